@@ -45,6 +45,8 @@ class EnvConfig:
     """Evaluation episode length in env steps (OGBench: 1000 for point and ant mazes)."""
     integrator: Literal['rk4', 'euler'] = 'rk4'
     """Physics integrator. OGBench uses RK4; Euler is faster but does not match it."""
+    unroll_substeps: bool = False
+    """Unroll the 5 physics substeps in the graph (longer compile, maybe faster on GPU)."""
 
 
 @struct.dataclass
@@ -188,9 +190,11 @@ class MazeEnv:
         # Local walls are placed from the cell the step starts in (see the module docstring).
         data = self._place_walls(data)
         data = data.replace(qpos=data.qpos + 0.2 * jnp.clip(action, -1.0, 1.0), qvel=jnp.zeros_like(data.qvel))
-        for _ in range(self.frame_skip):  # unrolled on purpose: 5 substeps fuse better than a loop
-            data = mjx.step(self.model, data)
-        return data
+        if self.cfg.unroll_substeps:
+            for _ in range(self.frame_skip):
+                data = mjx.step(self.model, data)
+            return data
+        return jax.lax.fori_loop(0, self.frame_skip, lambda _, d: mjx.step(self.model, d), data)
 
     def set_xy(self, data, xy):
         return data.replace(qpos=data.qpos.at[:2].set(xy))

@@ -1,0 +1,199 @@
+"""Offline dataset generation with the MJX env: vmap over episodes, lax.scan over time.
+
+Recipes (OGBench's, FACTS.md section 3) are JSON cards in `datasets/<name>.json`; a
+user adds a dataset by adding a card. Output is OGBench's file layout.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import time
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_gcrl import mazes
+from mjx_gcrl.env import EnvConfig, MazeEnv
+
+DATASETS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'datasets')
+KINDS = ('navigate', 'stitch', 'explore')
+
+
+@dataclasses.dataclass(frozen=True)
+class Recipe:
+    """How a dataset is generated (one card per dataset)."""
+
+    body: str = 'point'
+    """Agent body: 'point'."""
+    maze: str = 'medium'
+    """Layout name (envs/<maze>.txt)."""
+    kind: Literal['navigate', 'stitch', 'explore'] = 'navigate'
+    """Collector: navigate (vertex-cell goals, new goal on success), stitch (goals 4 BFS steps
+    away, short episodes) or explore (random direction every `explore_every` steps)."""
+    num_episodes: int = 1000
+    """Episodes in the training file (the validation file has num_episodes // 10 more)."""
+    episode_steps: int = 1001
+    """Transitions recorded per episode."""
+    noise: float = 0.5
+    """Std of the Gaussian action noise added to the expert's action (then clipped to [-1, 1])."""
+    seed: int = 0
+    """Seed of the training file; the validation file uses seed + 1."""
+    stitch_steps: int = 4
+    """BFS distance of stitch goals."""
+    explore_every: int = 10
+    """Steps between direction changes in explore datasets."""
+
+    def check(self):
+        if self.kind not in KINDS:
+            raise ValueError(f'unknown dataset kind {self.kind!r}; one of {", ".join(KINDS)}')
+        if self.num_episodes < 1 or self.episode_steps < 2:
+            raise ValueError('a dataset needs num_episodes >= 1 and episode_steps >= 2')
+        if self.noise < 0:
+            raise ValueError('noise must be >= 0')
+        return self
+
+
+def dataset_names(cards_dir: str = DATASETS_DIR) -> list[str]:
+    if not os.path.isdir(cards_dir):
+        return []
+    return sorted(f[:-5] for f in os.listdir(cards_dir) if f.endswith('.json') and not f.endswith('.card.json'))
+
+
+def load_recipe(name: str, cards_dir: str = DATASETS_DIR) -> Recipe:
+    """Recipe of dataset `name` (e.g. 'pointmaze-medium-navigate'; a '-v0' suffix is accepted)."""
+    name = name[:-3] if name.endswith('-v0') else name
+    path = os.path.join(cards_dir, f'{name}.json')
+    if not os.path.isfile(path):
+        raise ValueError(f'unknown dataset {name!r}; available: {", ".join(dataset_names(cards_dir))} '
+                         f'(a new dataset is a card {path})')
+    with open(path) as f:
+        card = json.load(f)
+    fields = {f.name for f in dataclasses.fields(Recipe)}
+    unknown = set(card.get('recipe', {})) - fields
+    if unknown:
+        raise ValueError(f'{path}: unknown recipe fields {sorted(unknown)}; known: {sorted(fields)}')
+    return Recipe(**card['recipe']).check()
+
+
+def file_stem(name: str) -> str:
+    name = name[:-3] if name.endswith('-v0') else name
+    return f'{name}-v0'
+
+
+def _goal_cell(key, recipe: Recipe, t: mazes.MazeTables, start_cell):
+    """A goal cell for an episode starting in `start_cell`."""
+    if recipe.kind == 'stitch':
+        cand = t.dist[start_cell] == recipe.stitch_steps
+        logits = jnp.where(cand, 0.0, -jnp.inf)
+        pick = jax.random.categorical(key, logits)
+        return jnp.where(cand.any(), pick, start_cell)
+    return jax.random.categorical(key, jnp.where(t.vertex, 0.0, -jnp.inf))
+
+
+def expert_action(env: MazeEnv, obs, direction):
+    """Direction-following controller. The point mass moves along the commanded direction."""
+    del env, obs
+    return direction
+
+
+def make_collect_episodes(env: MazeEnv, recipe: Recipe):
+    """Returns episodes(keys [E]) -> dict of [E, T, ...] arrays; pure, jittable."""
+    recipe.check()
+    t = env.tables
+
+    def episode(key):
+        k_start, k_goal, k_noise_s, k_noise_g, k_reset, k_run = jax.random.split(key, 6)
+        start = jax.random.randint(k_start, (), 0, t.free_xy.shape[0])
+        goal_cell = _goal_cell(k_goal, recipe, t, start)
+        state = env.reset_to(k_reset, env.noise_xy(k_noise_s, t.free_xy[start]),
+                             env.noise_xy(k_noise_g, t.free_xy[goal_cell]))
+
+        def body(carry, k):
+            state, goal_cell, direction = carry
+            k_act, k_new, k_noise, k_dir = jax.random.split(k, 4)
+            xy = state.obs[:2]
+            if recipe.kind == 'explore':
+                angle = jax.random.uniform(k_dir, (), minval=0.0, maxval=2 * jnp.pi)
+                fresh = jnp.stack([jnp.cos(angle), jnp.sin(angle)])
+                direction = jnp.where(state.t % recipe.explore_every == 0, fresh, direction)
+            else:
+                sub = mazes.oracle_subgoal(t, xy, goal_cell)
+                direction = (sub - xy) / (jnp.linalg.norm(sub - xy) + 1e-6)
+            action = expert_action(env, state.obs, direction)
+            action = jnp.clip(action + recipe.noise * jax.random.normal(k_act, action.shape), -1.0, 1.0)
+            rec = dict(observations=state.obs, actions=action, qpos=state.data.qpos, qvel=state.data.qvel)
+            state = env.step(state, action)
+            if recipe.kind == 'navigate':
+                new_cell = _goal_cell(k_new, recipe, t, goal_cell)
+                new_xy = env.noise_xy(k_noise, t.free_xy[new_cell])
+                goal_cell = jnp.where(state.success, new_cell, goal_cell)
+                state = state.replace(goal_xy=jnp.where(state.success, new_xy, state.goal_xy))
+            return (state, goal_cell, direction), rec
+
+        keys = jax.random.split(k_run, recipe.episode_steps)
+        _, rec = jax.lax.scan(body, (state, goal_cell, jnp.zeros(2)), keys)
+        return rec
+
+    return jax.vmap(episode)
+
+
+def collect(recipe: Recipe, env: MazeEnv | None = None, num_episodes: int | None = None, seed: int | None = None,
+            chunk: int | None = None) -> dict[str, np.ndarray]:
+    """Generate `num_episodes` episodes (default: the recipe's) -> OGBench arrays (numpy)."""
+    env = env or MazeEnv(EnvConfig(body=recipe.body, maze=recipe.maze))
+    n = recipe.num_episodes if num_episodes is None else num_episodes
+    seed = recipe.seed if seed is None else seed
+    fn = jax.jit(make_collect_episodes(env, recipe))
+    keys = jax.random.split(jax.random.PRNGKey(seed), n)
+    chunk = chunk or n
+    parts = [jax.device_get(fn(keys[i:i + chunk])) for i in range(0, n, chunk)]
+    rec = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    e, tt = rec['observations'].shape[:2]
+    out = {k: v.reshape(e * tt, *v.shape[2:]).astype(np.float32) for k, v in rec.items()}
+    terminals = np.zeros((e, tt), dtype=bool)
+    terminals[:, -1] = True
+    out['terminals'] = terminals.reshape(-1)
+    return out
+
+
+def checksum(arrays: dict[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for k in sorted(arrays):
+        h.update(k.encode())
+        h.update(np.ascontiguousarray(arrays[k]).tobytes())
+    return h.hexdigest()
+
+
+def write_dataset(name: str, out_dir: str = DATASETS_DIR, num_episodes: int | None = None,
+                  seed: int | None = None, recipe: Recipe | None = None, log=print) -> dict:
+    """Generate NAME-v0.npz and NAME-v0-val.npz (+ NAME-v0.card.json) in out_dir."""
+    from mjx_gcrl import data  # local: data imports nothing from here, keep import order loose
+
+    recipe = recipe or load_recipe(name)
+    n = recipe.num_episodes if num_episodes is None else num_episodes
+    seed = recipe.seed if seed is None else seed
+    env = MazeEnv(EnvConfig(body=recipe.body, maze=recipe.maze))
+    stem = file_stem(name)
+    card = dict(name=stem, recipe=dataclasses.asdict(recipe), num_episodes=n, seed=seed, files={})
+    for suffix, count, s in (('', n, seed), ('-val', max(1, n // 10), seed + 1)):
+        t0 = time.perf_counter()
+        arrays = collect(recipe, env, count, s)
+        secs = time.perf_counter() - t0
+        path = os.path.join(out_dir, f'{stem}{suffix}.npz')
+        data.save_npz(path, arrays)
+        card['files'][os.path.basename(path)] = dict(
+            episodes=count, transitions=int(len(arrays['terminals'])), seconds=round(secs, 2),
+            sha256=checksum(arrays), shapes={k: list(v.shape) for k, v in arrays.items()})
+        log(f'wrote {path}: {count} episodes, {len(arrays["terminals"])} transitions in {secs:.1f} s')
+    card_path = os.path.join(out_dir, f'{stem}.card.json')
+    tmp = card_path + '.tmp'
+    with open(tmp, 'w') as f:
+        json.dump(card, f, indent=1)
+    os.replace(tmp, card_path)
+    return card
+

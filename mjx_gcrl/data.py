@@ -1,0 +1,433 @@
+"""OGBench datasets: validated .npz IO on the host, a Dataset pytree and a goal sampler on device.
+
+File layout (OGBench's): one `.npz` per split, `NAME.npz` and `NAME-val.npz`, holding
+
+- `observations [N, obs_dim]` float, `actions [N, act_dim]` float,
+- `terminals [N]` bool (or 0/1), True on the last step of each episode,
+- optionally `qpos [N, nq]`, `qvel [N, nv]` float: the simulator state before the step.
+
+`Dataset` turns the N stored steps into transitions exactly as
+`ogbench.utils.load_dataset(compact_dataset=False)` does: the last step of every episode
+has no action that leads anywhere, so it only survives as the `next_observations` of the
+step before it, and an episode of L steps gives L-1 transitions.
+
+`sample` is OGBench's GCDataset/HGCDataset relabelling written with jax.random, so a whole
+training step (sampling included) can be jitted and vmapped over seeds. Indices are
+int32: datasets up to 2**31 rows.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import pickle
+import secrets
+import zipfile
+import zlib
+from pathlib import Path
+from typing import Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+REQUIRED_KEYS = ('observations', 'actions', 'terminals')
+OPTIONAL_KEYS = ('qpos', 'qvel')
+"""Checked when present: OGBench files carry them, but transitions do not need them."""
+_FLOAT_KEYS = ('observations', 'actions', 'qpos', 'qvel')
+
+
+class DatasetError(ValueError):
+    """A dataset file or array dict that cannot be used; the message says why and what to do."""
+
+
+# ----------------------------------------------------------------------------------------
+# Host side: validation and .npz IO
+
+
+def dataset_name(path: str | os.PathLike) -> str:
+    """`.../pointmaze-medium-navigate-v0-val.npz` -> `pointmaze-medium-navigate-v0`.
+
+    Both splits come from one collection run, so the remedy names the dataset, not the split.
+    """
+    name = Path(path).name
+    if name.endswith('.npz'):
+        name = name[:-len('.npz')]
+    if name.endswith('-val'):
+        name = name[:-len('-val')]
+    return name
+
+
+def _collect_hint(path) -> str:
+    return f'Regenerate it with `python collect.py --dataset {dataset_name(path)}`.'
+
+
+def _check_keys(arrays: Mapping[str, np.ndarray]) -> None:
+    missing = [k for k in REQUIRED_KEYS if k not in arrays]
+    if missing:
+        raise DatasetError(f'missing key(s) {missing}; found {sorted(arrays)}. '
+                           f'An OGBench dataset needs {list(REQUIRED_KEYS)}.')
+
+
+def _check_shapes(arrays: Mapping[str, np.ndarray]) -> int:
+    """Returns N, the number of stored steps."""
+    ndims = {'observations': 2, 'actions': 2, 'terminals': 1, 'qpos': 2, 'qvel': 2}
+    present = [k for k in REQUIRED_KEYS + OPTIONAL_KEYS if k in arrays]
+    for k in present:
+        if arrays[k].ndim != ndims[k]:
+            raise DatasetError(f'{k!r} has shape {arrays[k].shape} ({arrays[k].ndim}-d); '
+                               f'expected {ndims[k]}-d ([N{", dim" if ndims[k] == 2 else ""}]).')
+    lengths = {k: arrays[k].shape[0] for k in present}
+    if len(set(lengths.values())) > 1:
+        raise DatasetError(f'arrays have mismatched lengths {lengths}; every key needs one '
+                           'row per stored step.')
+    n = lengths['terminals']
+    if n == 0:
+        raise DatasetError('the dataset has no rows.')
+    return n
+
+
+def _check_dtypes(arrays: Mapping[str, np.ndarray]) -> None:
+    for k in _FLOAT_KEYS:
+        if k in arrays and not np.issubdtype(arrays[k].dtype, np.floating):
+            raise DatasetError(f'{k!r} has dtype {arrays[k].dtype}; expected a floating dtype '
+                               '(float32).')
+    t = arrays['terminals']
+    if t.dtype == np.bool_:
+        return
+    if not (np.issubdtype(t.dtype, np.integer) or np.issubdtype(t.dtype, np.floating)):
+        raise DatasetError(f"'terminals' has dtype {t.dtype}; expected bool (or 0/1 numbers).")
+    bad = ~((t == 0) | (t == 1))
+    if bad.any():
+        rows = np.flatnonzero(bad)
+        raise DatasetError(f"'terminals' must be bool or 0/1, but {rows.size} row(s) hold other "
+                           f'values (first: row {rows[0]} = {t[rows[0]].item()!r}).')
+
+
+def _check_finite(arrays: Mapping[str, np.ndarray]) -> None:
+    for k in _FLOAT_KEYS:
+        if k not in arrays:
+            continue
+        bad_rows = ~np.isfinite(arrays[k]).all(axis=1)
+        if bad_rows.any():
+            rows = np.flatnonzero(bad_rows)
+            raise DatasetError(f'{k!r} has non-finite values (NaN/inf) in {rows.size} of '
+                               f'{bad_rows.size} rows (first: row {rows[0]}).')
+
+
+def _check_episodes(terminals: np.ndarray) -> None:
+    term = terminals.astype(bool)
+    if not term[-1]:
+        raise DatasetError(f"the last 'terminals' entry (row {term.size - 1}) is not True: the "
+                           'final episode is cut off (the file is incomplete).')
+    ends = np.flatnonzero(term)
+    starts = np.concatenate([[0], ends[:-1] + 1])
+    short = np.flatnonzero(ends - starts + 1 < 2)
+    if short.size:
+        e = short[0]
+        raise DatasetError(f'{short.size} episode(s) have fewer than 2 steps (first: episode {e}, '
+                           f'rows {starts[e]}..{ends[e]}); an episode needs at least one '
+                           'transition plus its final observation.')
+
+
+def validate(arrays: Mapping[str, np.ndarray]) -> None:
+    """Raises DatasetError unless `arrays` is a well-formed OGBench dataset (extra keys are ok)."""
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}
+    _check_keys(arrays)
+    _check_shapes(arrays)
+    _check_dtypes(arrays)
+    _check_finite(arrays)
+    _check_episodes(arrays['terminals'])
+
+
+def save_npz(path: str | os.PathLike, arrays: Mapping[str, np.ndarray], *,
+             check: bool = True, compress: bool = False) -> None:
+    """Writes `arrays` to exactly `path`, atomically: readers see the old file or the new one.
+
+    With `check`, the arrays are validated first, so a broken collection run fails now
+    rather than at load time. A crash mid-write leaves the old file and no temp file.
+    """
+    if check:
+        validate(arrays)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # Same directory, so os.replace is a rename on one filesystem (atomic); the leading dot
+    # keeps half-written files out of `*.npz` globs.
+    tmp = path.parent / f'.{path.name}.{secrets.token_hex(6)}.tmp'
+    # os.open applies the umask, unlike tempfile's 0600, so the final file has normal modes.
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        # A file object, not a name: np.savez would append '.npz' to names without it.
+        with os.fdopen(fd, 'wb') as f:
+            (np.savez_compressed if compress else np.savez)(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+
+
+def _fsync_dir(directory: Path) -> None:
+    # Makes the rename itself durable; not every platform lets one open a directory.
+    try:
+        dfd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(dfd)
+    except OSError:
+        pass
+    finally:
+        os.close(dfd)
+
+
+_READ_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, ValueError, OSError,
+                pickle.UnpicklingError, KeyError)
+
+
+def load_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Reads and validates an OGBench .npz; raises DatasetError saying what is wrong."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f'dataset file {str(path)!r} does not exist. Create it with '
+                           f'`python collect.py --dataset {dataset_name(path)}`.')
+    try:
+        # allow_pickle=False: a dataset never needs object arrays, and unpickling runs code.
+        f = np.load(path, allow_pickle=False)
+        if not isinstance(f, np.lib.npyio.NpzFile):
+            raise ValueError('it is a single .npy array, not an .npz archive')
+        with f:
+            # Reading every member now surfaces truncation here, not at first use.
+            arrays = {k: f[k] for k in f.files}
+    except _READ_ERRORS as e:
+        raise DatasetError(f'cannot read {str(path)!r} as an .npz archive (truncated or '
+                           f'corrupt?): {type(e).__name__}: {e}. {_collect_hint(path)}') from e
+    try:
+        validate(arrays)
+    except DatasetError as e:
+        raise DatasetError(f'{str(path)!r}: {e} {_collect_hint(path)}') from None
+    return arrays
+
+
+# ----------------------------------------------------------------------------------------
+# Device side: the Dataset pytree
+
+
+@struct.dataclass
+class Dataset:
+    """Transitions on device; M = stored steps minus one per episode."""
+
+    observations: jax.Array
+    """[M, obs_dim] float32, the state each transition starts from."""
+    next_observations: jax.Array
+    """[M, obs_dim] float32, the state it leads to."""
+    actions: jax.Array
+    """[M, act_dim] float32."""
+    terminals: jax.Array
+    """[M] float32, 1 on the last transition of each trajectory."""
+    traj_end: jax.Array
+    """[M] int32, index of the last transition of the trajectory holding each index."""
+
+    @property
+    def size(self) -> int:
+        """M, static under jit (it is a shape)."""
+        return self.observations.shape[0]
+
+
+def transitions_from_arrays(arrays: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Host-side numpy version of the Dataset fields (validated first)."""
+    validate(arrays)
+    obs = np.asarray(arrays['observations'], dtype=np.float32)
+    act = np.asarray(arrays['actions'], dtype=np.float32)
+    term = np.asarray(arrays['terminals']).astype(bool)
+    keep = ~term                                   # rows that have a successor in their episode
+    has_prev = np.concatenate([[False], keep[:-1]])  # rows that are some row's successor
+    # A transition is the last of its trajectory when the row after it ends the episode.
+    new_term = np.concatenate([term[1:], [True]])[keep].astype(np.float32)
+    ends = np.flatnonzero(new_term).astype(np.int32)
+    traj_end = ends[np.searchsorted(ends, np.arange(new_term.size))]
+    return {
+        'observations': obs[keep],
+        'next_observations': obs[has_prev],
+        'actions': act[keep],
+        'terminals': new_term,
+        'traj_end': traj_end.astype(np.int32),
+    }
+
+
+def dataset_from_arrays(arrays: Mapping[str, np.ndarray]) -> Dataset:
+    """Validated stored steps (numpy) -> Dataset of transitions (jax arrays)."""
+    t = transitions_from_arrays(arrays)
+    return Dataset(**{k: jnp.asarray(v) for k, v in t.items()})
+
+
+def load_dataset(path: str | os.PathLike) -> Dataset:
+    """`load_npz` then `dataset_from_arrays`."""
+    return dataset_from_arrays(load_npz(path))
+
+
+# ----------------------------------------------------------------------------------------
+# Device side: goal relabelling
+
+
+@dataclasses.dataclass(frozen=True)
+class SamplerConfig:
+    """How `sample` picks goals (OGBench's GCDataset/HGCDataset settings; HIQL defaults).
+
+    Hashable, so it is passed to jit as a static argument.
+    """
+
+    value_p_curgoal: float = 0.2
+    """Probability that a value goal is the current state."""
+    value_p_trajgoal: float = 0.5
+    """Probability that a value goal is a future state of the same trajectory."""
+    value_p_randomgoal: float = 0.3
+    """Probability that a value goal is a uniformly random dataset state."""
+    value_geom_sample: bool = True
+    """Future value goals at a Geometric(1 - discount) offset (else uniform over the future)."""
+    actor_p_curgoal: float = 0.0
+    """Probability that an actor goal is the current state."""
+    actor_p_trajgoal: float = 1.0
+    """Probability that an actor goal is a future state of the same trajectory."""
+    actor_p_randomgoal: float = 0.0
+    """Probability that an actor goal (and the high-level actor goal) is random."""
+    actor_geom_sample: bool = False
+    """Future actor goals at a geometric offset (else uniform over the future)."""
+    subgoal_steps: int = 25
+    """How far ahead the low-level goal / high-level target lies, in transitions."""
+    discount: float = 0.99
+    """Discount; sets the geometric offset's parameter 1 - discount."""
+    gc_negative: bool = True
+    """Rewards -1/0 (True) or 0/1 (False) for not-reached / reached."""
+
+    def check(self) -> 'SamplerConfig':
+        """Raises ValueError on an inconsistent config; returns self."""
+        for who in ('value', 'actor'):
+            ps = {n: getattr(self, f'{who}_p_{n}goal') for n in ('cur', 'traj', 'random')}
+            for n, p in ps.items():
+                if not 0.0 <= p <= 1.0:
+                    raise ValueError(f'{who}_p_{n}goal = {p} is not a probability in [0, 1].')
+            if abs(sum(ps.values()) - 1.0) > 1e-6:
+                raise ValueError(f'{who} goal probabilities cur/traj/random = '
+                                 f'{ps["cur"]}/{ps["traj"]}/{ps["random"]} sum to '
+                                 f'{sum(ps.values())}, not 1.')
+        if not 0.0 < self.discount < 1.0:
+            raise ValueError(f'discount = {self.discount} must lie in (0, 1).')
+        if self.subgoal_steps < 1:
+            raise ValueError(f'subgoal_steps = {self.subgoal_steps} must be at least 1.')
+        return self
+
+
+# Caps the float before the int32 cast (a tiny 1 - discount could exceed int32); any cap
+# above every trajectory length gives the same clipped goals.
+_MAX_OFFSET = 2 ** 30
+
+
+def geometric_offsets(key: jax.Array, shape: tuple[int, ...], discount: float) -> jax.Array:
+    """int32 samples of Geometric(p = 1 - discount) on {1, 2, ...}, capped at 2**30.
+
+    Inverse CDF: P(K > k) = discount**k, so K = floor(log U / log discount) + 1.
+    """
+    u = 1.0 - jax.random.uniform(key, shape)        # (0, 1]: U = 1 gives K = 1
+    u = jnp.maximum(u, jnp.finfo(u.dtype).tiny)     # log(0) would be -inf
+    # log1p of the small p: log(discount) in float32 is 0 for discount within 6e-8 of 1.
+    log_q = jnp.log1p(-(1.0 - discount))
+    k = jnp.floor(jnp.log(u) / log_q) + 1.0
+    return jnp.clip(k, 1.0, float(_MAX_OFFSET)).astype(jnp.int32)
+
+
+def clipped_ahead(idxs: jax.Array, steps: jax.Array, final: jax.Array) -> jax.Array:
+    """min(idxs + steps, final) for steps >= 0, without forming idxs + steps (no int overflow)."""
+    return idxs + jnp.minimum(steps, final - idxs)
+
+
+def future_idxs(key: jax.Array, idxs: jax.Array, final: jax.Array, geom: bool,
+                discount: float) -> jax.Array:
+    """A future index of the same trajectory, in [min(idx + 1, final), final].
+
+    geom: idx + Geometric offset, clipped to the trajectory end. Else uniform between
+    idx + 1 and the end (OGBench's rounding of a uniform interpolation).
+    """
+    if geom:
+        return clipped_ahead(idxs, geometric_offsets(key, idxs.shape, discount), final)
+    u = jax.random.uniform(key, idxs.shape)
+    lo = jnp.minimum(idxs + 1, final)
+    # OGBench rounds lo*u + final*(1-u); final - (final-lo)*u is the same number, computed
+    # on the small span so float32 stays exact for datasets beyond 2**24 rows.
+    back = jnp.round((final - lo).astype(jnp.float32) * u).astype(jnp.int32)
+    return final - jnp.clip(back, 0, final - lo)
+
+
+def goal_idxs(key: jax.Array, idxs: jax.Array, final: jax.Array, num: int, p_cur: float,
+              p_traj: float, geom: bool, discount: float) -> jax.Array:
+    """OGBench's sample_goals: current with p_cur, future with p_traj, else uniform in [0, num).
+
+    p_random is implied (1 - p_cur - p_traj). The 1e-6 is OGBench's guard against p_cur = 1;
+    it leaves a ~1e-6 chance of a random goal even when p_traj = 1 - p_cur.
+    """
+    k_rand, k_mid, k_traj, k_cur = jax.random.split(key, 4)
+    random = jax.random.randint(k_rand, idxs.shape, 0, num)
+    middle = future_idxs(k_mid, idxs, final, geom, discount)
+    goal = jnp.where(jax.random.uniform(k_traj, idxs.shape) < p_traj / (1.0 - p_cur + 1e-6),
+                     middle, random)
+    return jnp.where(jax.random.uniform(k_cur, idxs.shape) < p_cur, idxs, goal)
+
+
+def sample_idxs(key: jax.Array, dataset: Dataset, batch_size: int,
+                cfg: SamplerConfig) -> dict[str, jax.Array]:
+    """Like `sample`, but returns the int32 row indices instead of gathered observations.
+
+    Keys: idxs, value_goals, actor_goals, low_actor_goals, high_actor_goals, high_actor_targets.
+    """
+    cfg.check()
+    num = dataset.size
+    k_idx, k_value, k_actor, k_high, k_high_rand, k_pick = jax.random.split(key, 6)
+    idxs = jax.random.randint(k_idx, (batch_size,), 0, num)
+    final = dataset.traj_end[idxs]
+    value = goal_idxs(k_value, idxs, final, num, cfg.value_p_curgoal, cfg.value_p_trajgoal,
+                      cfg.value_geom_sample, cfg.discount)
+    actor = goal_idxs(k_actor, idxs, final, num, cfg.actor_p_curgoal, cfg.actor_p_trajgoal,
+                      cfg.actor_geom_sample, cfg.discount)
+    low = clipped_ahead(idxs, cfg.subgoal_steps, final)
+    # High level (HGCDataset): a future goal with the target subgoal_steps towards it, or a
+    # random goal whose target is simply subgoal_steps ahead in the own trajectory.
+    high_traj_goal = future_idxs(k_high, idxs, final, cfg.actor_geom_sample, cfg.discount)
+    high_traj_target = clipped_ahead(idxs, cfg.subgoal_steps, high_traj_goal)
+    high_rand_goal = jax.random.randint(k_high_rand, (batch_size,), 0, num)
+    pick_random = jax.random.uniform(k_pick, (batch_size,)) < cfg.actor_p_randomgoal
+    return {
+        'idxs': idxs,
+        'value_goals': value,
+        'actor_goals': actor,
+        'low_actor_goals': low,
+        'high_actor_goals': jnp.where(pick_random, high_rand_goal, high_traj_goal),
+        'high_actor_targets': jnp.where(pick_random, low, high_traj_target),
+    }
+
+
+def sample(key: jax.Array, dataset: Dataset, batch_size: int,
+           cfg: SamplerConfig = SamplerConfig()) -> dict[str, jax.Array]:
+    """A relabelled batch. Jit with `static_argnames=('batch_size', 'cfg')`.
+
+    Keys: observations, next_observations, actions, value_goals, rewards, masks,
+    actor_goals, low_actor_goals, high_actor_goals, high_actor_targets.
+    """
+    ix = sample_idxs(key, dataset, batch_size, cfg)
+    idxs = ix['idxs']
+    obs = dataset.observations
+    success = (idxs == ix['value_goals']).astype(jnp.float32)
+    return {
+        'observations': obs[idxs],
+        'next_observations': dataset.next_observations[idxs],
+        'actions': dataset.actions[idxs],
+        'value_goals': obs[ix['value_goals']],
+        'rewards': success - (1.0 if cfg.gc_negative else 0.0),
+        'masks': 1.0 - success,
+        'actor_goals': obs[ix['actor_goals']],
+        'low_actor_goals': obs[ix['low_actor_goals']],
+        'high_actor_goals': obs[ix['high_actor_goals']],
+        'high_actor_targets': obs[ix['high_actor_targets']],
+    }
