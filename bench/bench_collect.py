@@ -1,0 +1,64 @@
+"""Dataset generation speed: MJX collector (wall variants) vs the ogbench CPU env loop.
+
+  python bench/bench_collect.py [--dataset pointmaze-medium-navigate] [--ogbench-steps 20000]
+"""
+
+import argparse
+import dataclasses
+import time
+
+import jax
+import numpy as np
+
+from bench.common import table, timed
+from mjx_gcrl import collect, mazes
+from mjx_gcrl.env import EnvConfig, MazeEnv
+
+
+def ogbench_steps_per_s(maze, steps):
+    import gymnasium
+    import ogbench  # noqa: F401
+    env = gymnasium.make(f'pointmaze-{maze}-v0', terminate_at_goal=False, max_episode_steps=10**9).unwrapped
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    acts = np.clip(rng.normal(size=(steps, 2)), -1, 1)
+    t0 = time.perf_counter()
+    for a in acts:
+        env.step(a)
+    return steps / (time.perf_counter() - t0)
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument('--dataset', default='pointmaze-medium-navigate')
+    p.add_argument('--ogbench-steps', type=int, default=20000)
+    p.add_argument('--walls', nargs='+', default=['local', 'merged', 'cells'])
+    p.add_argument('--integrators', nargs='+', default=['rk4'])
+    p.add_argument('--episodes', type=int, default=None)
+    p.add_argument('--unroll', action='store_true')
+    a = p.parse_args()
+    recipe = collect.load_recipe(a.dataset)
+    n = a.episodes or recipe.num_episodes
+    rows = []
+    if a.ogbench_steps:
+        try:
+            sps = ogbench_steps_per_s(recipe.maze, a.ogbench_steps)
+            rows.append(['ogbench CPU env loop (1 core, baseline)', '-', '-', f'{n * recipe.episode_steps / sps:.1f} (est.)',
+                         f'{sps:,.0f}', '1.0x'])
+        except ImportError:
+            sps = None
+    for walls in a.walls:
+        for integ in a.integrators:
+            env = MazeEnv(EnvConfig(maze=recipe.maze, walls=walls, integrator=integ, unroll_substeps=a.unroll))
+            fn = jax.jit(collect.make_collect_episodes(env, recipe))
+            keys = jax.random.split(jax.random.PRNGKey(0), n)
+            first, best, out = timed(fn, keys, repeats=2)
+            tps = n * recipe.episode_steps / best
+            rows.append([f'MJX walls={walls} {integ}', len(env.mj_model.geom_bodyid), f'{first - best:.1f}',
+                         f'{best:.2f}', f'{tps:,.0f}', f'{tps / sps:.1f}x' if sps else '-'])
+    table(f'{a.dataset}: {n} episodes x {recipe.episode_steps} steps on {jax.devices()[0].device_kind}',
+          ['collector', 'geoms', 'compile s', 'run s', 'transitions/s', 'vs ogbench'], rows, 'bench_collect.md')
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,105 @@
+"""Training throughput: scanned, device-sampled, vmapped updates vs a host-loop baseline.
+
+The baseline is the pattern of the reference implementation: numpy goal relabelling on
+the host for every update, then one jitted update call per batch.
+
+  python bench/bench_train.py [--env pointmaze-medium-navigate] [--agents pi-hiql hiql]
+"""
+
+import argparse
+import dataclasses
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bench.common import table
+from mjx_gcrl import collect, data
+from mjx_gcrl.config import TrainConfig
+from mjx_gcrl.trainer import Trainer, seed_keys
+
+
+def host_sample(rng, d, batch, c):
+    """numpy goal relabelling with the same semantics as mjx_gcrl.data.sample."""
+    n = d['observations'].shape[0]
+    idx = rng.integers(0, n, batch)
+    final = d['traj_end'][idx]
+
+    def goals(p_cur, p_traj, geom):
+        rand = rng.integers(0, n, batch)
+        if geom:
+            mid = np.minimum(idx + rng.geometric(1 - c.discount, batch), final)
+        else:
+            u = rng.random(batch)
+            mid = np.round(np.minimum(idx + 1, final) * u + final * (1 - u)).astype(int)
+        g = np.where(rng.random(batch) < p_traj / (1 - p_cur + 1e-6), mid, rand)
+        return np.where(rng.random(batch) < p_cur, idx, g)
+
+    vg = goals(c.value_p_curgoal, c.value_p_trajgoal, c.value_geom_sample)
+    ag = goals(c.actor_p_curgoal, c.actor_p_trajgoal, c.actor_geom_sample)
+    u = rng.random(batch)
+    hg = np.round(np.minimum(idx + 1, final) * u + final * (1 - u)).astype(int)
+    ht = np.minimum(idx + c.subgoal_steps, hg)
+    obs = d['observations']
+    succ = (idx == vg).astype(np.float32)
+    return dict(observations=obs[idx], next_observations=d['next_observations'][idx], actions=d['actions'][idx],
+                value_goals=obs[vg], rewards=succ - 1.0, masks=1.0 - succ, actor_goals=obs[ag],
+                low_actor_goals=obs[np.minimum(idx + c.subgoal_steps, final)], high_actor_goals=obs[hg],
+                high_actor_targets=obs[ht])
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument('--env', default='pointmaze-medium-navigate')
+    p.add_argument('--agents', nargs='+', default=['pi-hiql', 'hiql'])
+    p.add_argument('--seeds', nargs='+', type=int, default=[1, 8])
+    p.add_argument('--dtypes', nargs='+', default=['float32', 'bfloat16'])
+    p.add_argument('--chunk', type=int, default=1000)
+    p.add_argument('--host-updates', type=int, default=300)
+    p.add_argument('--dataset-dir', default='datasets')
+    a = p.parse_args()
+    path = os.path.join(a.dataset_dir, collect.file_stem(a.env) + '.npz')
+    if not os.path.isfile(path):
+        collect.write_dataset(a.env, a.dataset_dir)
+    ds = data.load_dataset(path)
+    host = {k: np.asarray(v) for k, v in dataclasses.asdict(ds).items()}
+    rows = []
+    for agent in a.agents:
+        cfg = TrainConfig(env=a.env, agent=agent, seeds=1, log_interval=a.chunk, eval_interval=a.chunk,
+                          train_steps=a.chunk, progress=False)
+        tr = Trainer(cfg)
+        st = tr.init(seed_keys(cfg), tr.geometry(ds))
+        one = jax.tree.map(lambda x: x[0], st.agent)
+        upd = jax.jit(lambda ag, b: ag.update(b))
+        rng = np.random.default_rng(0)
+        one, _ = upd(one, host_sample(rng, host, cfg.batch_size, tr.sampler_cfg))
+        jax.block_until_ready(one)
+        t0 = time.perf_counter()
+        for _ in range(a.host_updates):
+            one, info = upd(one, host_sample(rng, host, cfg.batch_size, tr.sampler_cfg))
+        jax.block_until_ready(one)
+        base = a.host_updates / (time.perf_counter() - t0)
+        rows.append([agent, 'host loop (baseline)', 'float32', 1, f'{base:,.0f}', f'{base:,.0f}', '1.0x'])
+        for dtype in a.dtypes:
+            for s in a.seeds:
+                cfg = dataclasses.replace(cfg, seeds=s, dtype=dtype)
+                tr = Trainer(cfg)
+                st = tr.init(seed_keys(cfg), tr.geometry(ds))
+                t0 = time.perf_counter()
+                st, m = tr.run_chunk(st, ds)
+                jax.block_until_ready(st)
+                comp = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                st, m = tr.run_chunk(st, ds)
+                jax.block_until_ready(st)
+                ups = a.chunk / (time.perf_counter() - t0)
+                rows.append([agent, f'scan x{a.chunk} (compile {comp:.0f} s)', dtype, s, f'{ups:,.0f}',
+                             f'{ups * s:,.0f}', f'{ups * s / base:.1f}x'])
+    table(f'training throughput, {a.env}, batch 1024, on {jax.devices()[0].device_kind}',
+          ['agent', 'loop', 'dtype', 'seeds', 'updates/s', 'seed-updates/s', 'vs host loop'], rows, 'bench_train.md')
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,131 @@
+"""GCIVL (OGBench): implicit V-learning with an ensemble of two value heads on concat(s, g)
+and an AWR actor; optional Eikonal term (Pi-GCIVL). Same interface as `HIQLAgent`."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple, Optional, Tuple
+
+import flax
+import jax
+import jax.numpy as jnp
+import optax
+
+from mjx_gcrl import eikonal
+from mjx_gcrl.agents.hiql import (actor_info, awr_loss, awr_weights, eikonal_term, ivl_value_loss, polyak,
+                                  prefixed, trainable)
+from mjx_gcrl.eikonal import EikonalConfig, SpeedGeometry
+from mjx_gcrl.networks import GCActor, GCValue
+
+
+@dataclasses.dataclass(frozen=True)
+class GCIVLConfig:
+    """GCIVL hyperparameters (OGBench defaults)."""
+
+    lr: float = 3e-4
+    """Adam learning rate."""
+    actor_hidden_dims: Tuple[int, ...] = (512, 512, 512)
+    """Hidden layers of the actor."""
+    value_hidden_dims: Tuple[int, ...] = (512, 512, 512)
+    """Hidden layers of each value head."""
+    layer_norm: bool = True
+    """LayerNorm in the value heads."""
+    actor_layer_norm: bool = False
+    """LayerNorm in the actor (OGBench's GCActor has none)."""
+    discount: float = 0.99
+    """Discount (OGBench uses 0.995 on giant and humanoid mazes)."""
+    tau: float = 0.005
+    """Polyak rate of the target value net, applied after every step."""
+    expectile: float = 0.9
+    """Expectile of the IVL value loss."""
+    alpha: float = 10.0
+    """AWR inverse temperature of the actor."""
+    eikonal: EikonalConfig = EikonalConfig()
+    """The Eikonal regulariser on the value net (weight 0 = plain GCIVL)."""
+    dtype: str = 'float32'
+    """Compute dtype of the networks (params stay float32), e.g. 'bfloat16'."""
+
+
+class GCIVLNetworks(NamedTuple):
+    value: GCValue
+    actor: GCActor
+
+
+def build_networks(cfg: GCIVLConfig, act_dim: int) -> GCIVLNetworks:
+    dtype = jnp.dtype(cfg.dtype)
+    return GCIVLNetworks(
+        value=GCValue(tuple(cfg.value_hidden_dims), rep_dim=None, layer_norm=cfg.layer_norm, dtype=dtype),
+        actor=GCActor(tuple(cfg.actor_hidden_dims), act_dim, layer_norm=cfg.actor_layer_norm, dtype=dtype))
+
+
+class GCIVLAgent(flax.struct.PyTreeNode):
+    """params: {'value', 'target_value', 'actor'}."""
+
+    params: dict
+    opt_state: Any
+    rng: jnp.ndarray
+    geometry: Optional[SpeedGeometry]
+    config: GCIVLConfig = flax.struct.field(pytree_node=False)
+    nets: GCIVLNetworks = flax.struct.field(pytree_node=False)
+
+    @classmethod
+    def create(cls, key, obs_dim: int, act_dim: int, cfg: GCIVLConfig = GCIVLConfig(),
+               geometry: Optional[SpeedGeometry] = None) -> 'GCIVLAgent':
+        eikonal.validate(cfg.eikonal, obs_dim, geometry)
+        nets = build_networks(cfg, act_dim)
+        # jit: eager flax init of the vmapped ensemble takes seconds on CPU.
+        k_value, k_actor, k_rng = jax.random.split(key, 3)
+        s = jnp.zeros((1, obs_dim), jnp.float32)
+        value = jax.jit(nets.value.init)(k_value, s, s)['params']
+        actor = jax.jit(nets.actor.init)(k_actor, jnp.zeros((1, 2 * obs_dim)))['params']
+        params = {'value': value, 'target_value': value, 'actor': actor}
+        opt_state = optax.adam(cfg.lr).init(trainable(params))
+        return cls(params=params, opt_state=opt_state, rng=k_rng, geometry=geometry, config=cfg, nets=nets)
+
+    def _value(self, params, s, g):
+        return self.nets.value.apply({'params': params}, s, g)
+
+    def value_loss(self, batch, grad_params):
+        target = self.params['target_value']
+        next_v_t = self._value(target, batch['next_observations'], batch['value_goals'])
+        v_t = self._value(target, batch['observations'], batch['value_goals'])
+        v = self._value(grad_params['value'], batch['observations'], batch['value_goals'])
+        return ivl_value_loss(v, next_v_t, v_t, batch['rewards'], batch['masks'], self.config.discount,
+                              self.config.expectile)
+
+    def actor_loss(self, batch, grad_params):
+        value, goals = self.params['value'], batch['actor_goals']
+        weights, adv = awr_weights(self._value(value, batch['observations'], goals),
+                                   self._value(value, batch['next_observations'], goals), self.config.alpha)
+        dist = self.nets.actor.apply({'params': grad_params['actor']},
+                                     jnp.concatenate([batch['observations'], goals], -1))
+        loss = awr_loss(weights, dist.log_prob(batch['actions']))
+        return loss, actor_info(loss, weights, adv, dist, batch['actions'])
+
+    def total_loss(self, batch, grad_params, key):
+        value_loss, value_info = self.value_loss(batch, grad_params)
+        actor_loss, act_info = self.actor_loss(batch, grad_params)
+        total = value_loss + actor_loss
+        info = {**prefixed('value', value_info), **prefixed('actor', act_info)}
+        if self.config.eikonal.enabled:
+            loss, sub = eikonal_term(self.config.eikonal, self.nets.value, grad_params['value'], batch,
+                                     self.geometry, key)
+            total = total + loss
+            info.update(prefixed('eikonal', sub))
+        info['total_loss'] = total
+        return total, info
+
+    def update(self, batch):
+        rng, key = jax.random.split(self.rng)
+        params = trainable(self.params)
+        grads, info = jax.grad(lambda p: self.total_loss(batch, p, key), has_aux=True)(params)
+        updates, opt_state = optax.adam(self.config.lr).update(grads, self.opt_state, params)
+        params = optax.apply_updates(params, updates)
+        target = polyak(params['value'], self.params['target_value'], self.config.tau)
+        info['grad_norm'] = optax.tree.norm(grads)
+        return self.replace(params={**params, 'target_value': target}, opt_state=opt_state, rng=rng), info
+
+    def sample_actions(self, observations, goals, key=None, temperature=0.0):
+        """Actions in [-1, 1] for one state [d] or a batch [B, d]; temperature 0 (or key None) = mode."""
+        dist = self.nets.actor.apply({'params': self.params['actor']}, jnp.concatenate([observations, goals], -1))
+        return jnp.clip(dist.sample(key, temperature), -1.0, 1.0)

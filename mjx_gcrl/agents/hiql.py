@@ -1,0 +1,236 @@
+"""HIQL (Park et al. 2023) with OGBench's defaults, plus the optional Eikonal term (Pi-HIQL).
+
+Networks: the value net is phi (goal representation of concat(s, g), length-normalised to
+norm sqrt(rep_dim)) plus two value heads on concat(s, phi([s; g])); a target copy of it;
+a low actor pi(a | s, phi([s; w])) that never trains phi; a high actor that predicts
+phi([s; s_{t+k}]) from concat(s, g).
+
+The array-level losses (`expectile_loss`, `ivl_value_loss`, `awr_weights`, `awr_loss`)
+and `polyak` are shared with GCIVL.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, NamedTuple, Optional, Tuple
+
+import flax
+import jax
+import jax.numpy as jnp
+import optax
+
+from mjx_gcrl import eikonal
+from mjx_gcrl.eikonal import EikonalConfig, SpeedGeometry
+from mjx_gcrl.networks import GCActor, GCValue
+
+ADV_WEIGHT_CLIP = 100.0
+
+
+# ----------------------------------------------------------------------------------------
+# Array-level losses (pure functions of network outputs; tested against numpy).
+
+
+def expectile_loss(adv, diff, expectile):
+    """|tau - 1(adv < 0)| * diff^2: the asymmetric weight is chosen by the advantage."""
+    weight = jnp.where(adv >= 0, expectile, 1 - expectile)
+    return weight * diff ** 2
+
+
+def ivl_value_loss(v, next_v_target, v_target, rewards, masks, discount, expectile):
+    """OGBench's implicit V-learning loss over an ensemble; values are [H, B].
+
+    The advantage uses the target net (min over heads for the next value, mean over heads
+    for the current one); each head regresses to its own target-head backup.
+    """
+    q = rewards + discount * masks * jnp.min(next_v_target, axis=0)
+    adv = q - jnp.mean(v_target, axis=0)
+    q_heads = rewards + discount * masks * next_v_target
+    loss = jnp.sum(jnp.mean(expectile_loss(adv, q_heads - v, expectile), axis=-1))
+    info = {'loss': loss, 'v_mean': v.mean(), 'v_max': v.max(), 'v_min': v.min(), 'adv_mean': adv.mean(),
+            'adv_pos_frac': jnp.mean(adv >= 0)}
+    return loss, info
+
+
+def awr_weights(v, next_v, alpha):
+    """exp(alpha * (mean_h V(s', g) - mean_h V(s, g))), clipped at 100, no gradient. Values [H, B]."""
+    adv = jnp.mean(next_v, axis=0) - jnp.mean(v, axis=0)
+    w = jnp.minimum(jnp.exp(alpha * adv), ADV_WEIGHT_CLIP)
+    return jax.lax.stop_gradient(w), jax.lax.stop_gradient(adv)
+
+
+def awr_loss(weights, log_prob):
+    return -jnp.mean(weights * log_prob)
+
+
+def actor_info(loss, weights, adv, dist, target):
+    return {'loss': loss, 'adv_mean': adv.mean(), 'weight_mean': weights.mean(),
+            'weight_clip_frac': jnp.mean(weights >= ADV_WEIGHT_CLIP),
+            'bc_log_prob': dist.log_prob(target).mean(), 'mse': jnp.mean((dist.mode() - target) ** 2)}
+
+
+def polyak(online, target, tau):
+    return jax.tree_util.tree_map(lambda o, t: tau * o + (1 - tau) * t, online, target)
+
+
+def prefixed(prefix, info):
+    return {f'{prefix}/{k}': v for k, v in info.items()}
+
+
+def trainable(params):
+    return {k: v for k, v in params.items() if k != 'target_value'}
+
+
+def eikonal_term(cfg: EikonalConfig, value_net, value_params, batch, geometry, key):
+    """The regulariser on the current value net, differentiated w.r.t. its full state input."""
+    def value_fn(p, s, g):
+        return value_net.apply({'params': p}, s, g)
+    return eikonal.eikonal_loss(value_fn, value_params, batch, cfg, geometry, key)
+
+
+# ----------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class HIQLConfig:
+    """HIQL hyperparameters (OGBench defaults)."""
+
+    lr: float = 3e-4
+    """Adam learning rate, shared by all trained networks."""
+    actor_hidden_dims: Tuple[int, ...] = (512, 512, 512)
+    """Hidden layers of the low and high actors."""
+    value_hidden_dims: Tuple[int, ...] = (512, 512, 512)
+    """Hidden layers of the value heads and of phi."""
+    layer_norm: bool = True
+    """LayerNorm in the value heads and phi."""
+    actor_layer_norm: bool = False
+    """LayerNorm in the actors (OGBench's GCActor has none)."""
+    discount: float = 0.99
+    """Discount (OGBench uses 0.995 on giant and humanoid mazes)."""
+    tau: float = 0.005
+    """Polyak rate of the target value net, applied after every step."""
+    expectile: float = 0.7
+    """Expectile of the IVL value loss."""
+    low_alpha: float = 3.0
+    """AWR inverse temperature of the low actor."""
+    high_alpha: float = 3.0
+    """AWR inverse temperature of the high actor."""
+    rep_dim: int = 10
+    """Size of the goal representation phi([s; g])."""
+    eikonal: EikonalConfig = EikonalConfig()
+    """The Eikonal regulariser on the value net (weight 0 = plain HIQL)."""
+    dtype: str = 'float32'
+    """Compute dtype of the networks (params stay float32), e.g. 'bfloat16'."""
+
+
+class HIQLNetworks(NamedTuple):
+    value: GCValue
+    low_actor: GCActor
+    high_actor: GCActor
+
+
+def build_networks(cfg: HIQLConfig, act_dim: int) -> HIQLNetworks:
+    dtype = jnp.dtype(cfg.dtype)
+    return HIQLNetworks(
+        value=GCValue(tuple(cfg.value_hidden_dims), rep_dim=cfg.rep_dim, layer_norm=cfg.layer_norm, dtype=dtype),
+        low_actor=GCActor(tuple(cfg.actor_hidden_dims), act_dim, layer_norm=cfg.actor_layer_norm, dtype=dtype),
+        high_actor=GCActor(tuple(cfg.actor_hidden_dims), cfg.rep_dim, layer_norm=cfg.actor_layer_norm,
+                           dtype=dtype))
+
+
+class HIQLAgent(flax.struct.PyTreeNode):
+    """params: {'value', 'target_value', 'low_actor', 'high_actor'}; phi lives in 'value'."""
+
+    params: dict
+    opt_state: Any
+    rng: jnp.ndarray
+    geometry: Optional[SpeedGeometry]
+    config: HIQLConfig = flax.struct.field(pytree_node=False)
+    nets: HIQLNetworks = flax.struct.field(pytree_node=False)
+
+    @classmethod
+    def create(cls, key, obs_dim: int, act_dim: int, cfg: HIQLConfig = HIQLConfig(),
+               geometry: Optional[SpeedGeometry] = None) -> 'HIQLAgent':
+        eikonal.validate(cfg.eikonal, obs_dim, geometry)
+        nets = build_networks(cfg, act_dim)
+        # jit: eager flax init of the vmapped ensemble takes seconds on CPU.
+        k_value, k_low, k_high, k_rng = jax.random.split(key, 4)
+        s = jnp.zeros((1, obs_dim), jnp.float32)
+        value = jax.jit(nets.value.init)(k_value, s, s)['params']
+        low = jax.jit(nets.low_actor.init)(k_low, jnp.zeros((1, obs_dim + cfg.rep_dim)))['params']
+        high = jax.jit(nets.high_actor.init)(k_high, jnp.zeros((1, 2 * obs_dim)))['params']
+        params = {'value': value, 'target_value': value, 'low_actor': low, 'high_actor': high}
+        opt_state = optax.adam(cfg.lr).init(trainable(params))
+        return cls(params=params, opt_state=opt_state, rng=k_rng, geometry=geometry, config=cfg, nets=nets)
+
+    def _value(self, params, s, g):
+        return self.nets.value.apply({'params': params}, s, g)
+
+    def _rep(self, params, s, g):
+        return self.nets.value.apply({'params': params}, s, g, method=GCValue.rep)
+
+    def value_loss(self, batch, grad_params):
+        target = self.params['target_value']
+        next_v_t = self._value(target, batch['next_observations'], batch['value_goals'])
+        v_t = self._value(target, batch['observations'], batch['value_goals'])
+        v = self._value(grad_params['value'], batch['observations'], batch['value_goals'])
+        return ivl_value_loss(v, next_v_t, v_t, batch['rewards'], batch['masks'], self.config.discount,
+                              self.config.expectile)
+
+    def low_actor_loss(self, batch, grad_params):
+        value, goals = self.params['value'], batch['low_actor_goals']
+        weights, adv = awr_weights(self._value(value, batch['observations'], goals),
+                                   self._value(value, batch['next_observations'], goals), self.config.low_alpha)
+        rep = jax.lax.stop_gradient(self._rep(value, batch['observations'], goals))
+        dist = self.nets.low_actor.apply({'params': grad_params['low_actor']},
+                                         jnp.concatenate([batch['observations'], rep], -1))
+        loss = awr_loss(weights, dist.log_prob(batch['actions']))
+        return loss, actor_info(loss, weights, adv, dist, batch['actions'])
+
+    def high_actor_loss(self, batch, grad_params):
+        value, goals, targets = self.params['value'], batch['high_actor_goals'], batch['high_actor_targets']
+        weights, adv = awr_weights(self._value(value, batch['observations'], goals),
+                                   self._value(value, targets, goals), self.config.high_alpha)
+        target_rep = jax.lax.stop_gradient(self._rep(value, batch['observations'], targets))
+        dist = self.nets.high_actor.apply({'params': grad_params['high_actor']},
+                                          jnp.concatenate([batch['observations'], goals], -1))
+        loss = awr_loss(weights, dist.log_prob(target_rep))
+        return loss, actor_info(loss, weights, adv, dist, target_rep)
+
+    def total_loss(self, batch, grad_params, key):
+        info = {}
+        total = 0.0
+        terms = [('value', self.value_loss), ('low_actor', self.low_actor_loss),
+                 ('high_actor', self.high_actor_loss)]
+        for prefix, fn in terms:
+            loss, sub = fn(batch, grad_params)
+            total = total + loss
+            info.update(prefixed(prefix, sub))
+        if self.config.eikonal.enabled:
+            loss, sub = eikonal_term(self.config.eikonal, self.nets.value, grad_params['value'], batch,
+                                     self.geometry, key)
+            total = total + loss
+            info.update(prefixed('eikonal', sub))
+        info['total_loss'] = total
+        return total, info
+
+    def update(self, batch):
+        rng, key = jax.random.split(self.rng)
+        params = trainable(self.params)
+        grads, info = jax.grad(lambda p: self.total_loss(batch, p, key), has_aux=True)(params)
+        updates, opt_state = optax.adam(self.config.lr).update(grads, self.opt_state, params)
+        params = optax.apply_updates(params, updates)
+        target = polyak(params['value'], self.params['target_value'], self.config.tau)
+        info['grad_norm'] = optax.tree.norm(grads)
+        return self.replace(params={**params, 'target_value': target}, opt_state=opt_state, rng=rng), info
+
+    def sample_actions(self, observations, goals, key=None, temperature=0.0):
+        """Actions in [-1, 1] for one state [d] or a batch [B, d]; temperature 0 (or key None) = mode."""
+        k_high, k_low = jax.random.split(key) if key is not None else (None, None)
+        high = self.nets.high_actor.apply({'params': self.params['high_actor']},
+                                          jnp.concatenate([observations, goals], -1))
+        rep = high.sample(k_high, temperature)
+        rep = rep / jnp.linalg.norm(rep, axis=-1, keepdims=True) * math.sqrt(self.config.rep_dim)
+        low = self.nets.low_actor.apply({'params': self.params['low_actor']},
+                                        jnp.concatenate([observations, rep], -1))
+        return jnp.clip(low.sample(k_low, temperature), -1.0, 1.0)

@@ -1,0 +1,43 @@
+"""Orbax checkpoints of the whole train state (all seeds), restored into a template.
+
+Orbax writes each step to a temporary directory and renames it when complete, so an
+interrupted save never leaves a checkpoint that looks finished.
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+
+class Checkpoints:
+    def __init__(self, directory: str, max_to_keep: int = 2):
+        self.directory = os.path.abspath(directory)
+        self.manager = ocp.CheckpointManager(
+            self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True))
+
+    def latest_step(self) -> int | None:
+        return self.manager.latest_step()
+
+    def save(self, step: int, state) -> None:
+        self.manager.save(step, args=ocp.args.StandardSave(state))
+        self.manager.wait_until_finished()
+
+    def restore(self, template, step: int | None = None):
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise FileNotFoundError(f'no checkpoint in {self.directory}')
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
+        restored = self.manager.restore(step, args=ocp.args.StandardRestore(abstract))
+        # Restored leaves keep the template's structure; make sure nothing silently changed shape.
+        for a, b in zip(jax.tree.leaves(template), jax.tree.leaves(restored)):
+            if np.shape(a) != np.shape(b):
+                raise ValueError(f'checkpoint in {self.directory} does not match this config '
+                                 f'(leaf shape {np.shape(b)} vs {np.shape(a)})')
+        return restored, step
+
+    def close(self):
+        self.manager.close()

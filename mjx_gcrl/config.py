@@ -1,0 +1,144 @@
+"""Run configuration: one frozen dataclass for the CLI, presets derived in one place."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Literal, Optional
+
+from mjx_gcrl.data import SamplerConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Train an offline goal-conditioned agent on an OGBench-format maze dataset."""
+
+    env: str = 'pointmaze-medium-navigate'
+    """Dataset name (a card in datasets/, e.g. pointmaze-large-stitch); it also names the env."""
+    agent: str = 'pi-hiql'
+    """Agent: hiql, pi-hiql, gcivl or pi-gcivl (pi- = Eikonal regulariser, constant speed, weight 1)."""
+    seeds: int = 1
+    """Number of seeds trained together in one program (vmapped)."""
+    seed: int = 0
+    """First seed; seed k of a multi-seed run equals a single-seed run with --seed seed+k."""
+    train_steps: int = 1_000_000
+    """Gradient updates per seed."""
+    eval_interval: int = 100_000
+    """Evaluate (and checkpoint) every this many updates, and at the end."""
+    eval_episodes: int = 50
+    """Evaluation episodes per task."""
+    eval_episode_length: Optional[int] = None
+    """Evaluation episode length; default the env's (1000 for point mazes)."""
+    log_interval: int = 5_000
+    """Updates per compiled chunk; metrics are averaged and written once per chunk."""
+    batch_size: int = 1024
+    """Transitions per update."""
+    dataset_dir: str = 'datasets'
+    """Where datasets live; a missing one is generated there first."""
+    num_episodes: Optional[int] = None
+    """Episodes to generate when the dataset is missing (default: the card's)."""
+    run_dir: Optional[str] = None
+    """Run directory; default runs/<env>-<agent>-<time>."""
+    resume: Optional[str] = None
+    """Continue the run in this directory from its last checkpoint (other flags are ignored)."""
+    hidden_dims: Optional[tuple[int, ...]] = None
+    """Override every MLP's hidden sizes (OGBench: 512 512 512); for small tests."""
+    eikonal_weight: Optional[float] = None
+    """Override the Eikonal weight (pi- agents: 1.0)."""
+    eikonal_speed: Optional[Literal['constant', 'linear', 'exponential']] = None
+    """Override the Eikonal speed profile."""
+    eikonal_variant: Optional[Literal['eikonal', 'hjb']] = None
+    """Override the regulariser form: the Eikonal residual or the HJB-style directional one."""
+    eikonal_obstacle: Optional[bool] = None
+    """Add the obstacle term (points inside wall cells; 2-d point maze only)."""
+    discount: Optional[float] = None
+    """Override the preset discount (0.99; 0.995 on giant and humanoid mazes)."""
+    dtype: Literal['float32', 'bfloat16'] = 'float32'
+    """Matmul compute dtype of the networks (parameters stay float32)."""
+    progress: bool = True
+    """Show a progress bar."""
+
+
+def parse_env_name(name: str) -> tuple[str, str, str]:
+    """'pointmaze-medium-navigate' -> ('point', 'medium', 'navigate')."""
+    name = name[:-3] if name.endswith('-v0') else name
+    parts = name.split('-')
+    if len(parts) != 3 or not parts[0].endswith('maze'):
+        raise ValueError(f'cannot read dataset name {name!r}; expected BODYmaze-MAZE-KIND, '
+                         'e.g. pointmaze-medium-navigate')
+    return parts[0][:-4], parts[1], parts[2]
+
+
+def check(cfg: TrainConfig) -> TrainConfig:
+    """Refuse impossible configs before anything compiles."""
+    from mjx_gcrl import agents, collect
+
+    if cfg.agent not in agents.AGENTS:
+        raise ValueError(f'unknown agent {cfg.agent!r}; available: {", ".join(sorted(agents.AGENTS))}')
+    names = collect.dataset_names()
+    base = cfg.env[:-3] if cfg.env.endswith('-v0') else cfg.env
+    if base not in names:
+        raise ValueError(f'unknown env/dataset {cfg.env!r}; available: {", ".join(names)}')
+    for f in ('seeds', 'train_steps', 'eval_interval', 'eval_episodes', 'log_interval', 'batch_size'):
+        if getattr(cfg, f) < 1:
+            raise ValueError(f'{f} must be >= 1, got {getattr(cfg, f)}')
+    if cfg.eval_interval % cfg.log_interval and cfg.log_interval % cfg.eval_interval:
+        raise ValueError(f'eval_interval ({cfg.eval_interval}) and log_interval ({cfg.log_interval}) must divide '
+                         'one another')
+    if cfg.train_steps % chunk_steps(cfg):
+        raise ValueError(f'train_steps ({cfg.train_steps}) must be a multiple of min(log_interval, eval_interval) '
+                         f'({chunk_steps(cfg)})')
+    if cfg.discount is not None and not 0 < cfg.discount < 1:
+        raise ValueError(f'discount must be in (0, 1), got {cfg.discount}')
+    return cfg
+
+
+def chunk_steps(cfg: TrainConfig) -> int:
+    return min(cfg.log_interval, cfg.eval_interval, cfg.train_steps)
+
+
+def presets(cfg: TrainConfig):
+    """OGBench's per-dataset flags -> (agent config, sampler config). The only place derived
+    hyper-parameters are computed."""
+    from mjx_gcrl import agents
+
+    body, maze, kind = parse_env_name(cfg.env)
+    is_hiql = cfg.agent.endswith('hiql')
+    discount = cfg.discount or (0.995 if maze == 'giant' or body == 'humanoid' else 0.99)
+    over: dict = dict(discount=discount, dtype=cfg.dtype)
+    if cfg.hidden_dims is not None:
+        over.update(actor_hidden_dims=tuple(cfg.hidden_dims), value_hidden_dims=tuple(cfg.hidden_dims))
+    if kind == 'explore' and is_hiql:
+        over.update(low_alpha=10.0, high_alpha=10.0)
+    acfg = agents.agent_config(cfg.agent, **over)
+    eik = acfg.eikonal
+    changes = {k: v for k, v in dict(weight=cfg.eikonal_weight, speed=cfg.eikonal_speed,
+                                     variant=cfg.eikonal_variant, obstacle=cfg.eikonal_obstacle).items()
+               if v is not None}
+    if changes:
+        acfg = dataclasses.replace(acfg, eikonal=dataclasses.replace(eik, **changes))
+    samp = dict(discount=discount, subgoal_steps=100 if body == 'humanoid' else 25)
+    if kind == 'stitch':
+        samp.update(actor_p_trajgoal=0.5, actor_p_randomgoal=0.5)
+    elif kind == 'explore':
+        samp.update(actor_p_trajgoal=0.0, actor_p_randomgoal=1.0)
+    return acfg, SamplerConfig(**samp).check()
+
+
+def to_json(obj) -> str:
+    def conv(o):
+        if dataclasses.is_dataclass(o):
+            return {f.name: conv(getattr(o, f.name)) for f in dataclasses.fields(o)}
+        if isinstance(o, (list, tuple)):
+            return [conv(x) for x in o]
+        return o
+    return json.dumps(conv(obj), indent=1)
+
+
+def from_json(text: str) -> TrainConfig:
+    d = json.loads(text)
+    d = d.get('train', d)
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    if d.get('hidden_dims') is not None:
+        d['hidden_dims'] = tuple(d['hidden_dims'])
+    return TrainConfig(**{k: v for k, v in d.items() if k in fields})

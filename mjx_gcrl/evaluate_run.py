@@ -1,0 +1,72 @@
+"""Evaluate a saved run: restore its checkpoint into a template and run the evaluator."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+
+import jax
+import numpy as np
+
+from mjx_gcrl import config, data
+from mjx_gcrl.checkpoint import Checkpoints
+from mjx_gcrl.runner import atomic_write, ensure_dataset, summarize
+from mjx_gcrl.trainer import Trainer, eval_keys, seed_keys
+
+
+def restore_run(run_dir: str, eval_episodes: int | None = None, step: int | None = None):
+    path = os.path.join(run_dir, 'config.json')
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f'{run_dir} is not a run directory (no config.json)')
+    with open(path) as f:
+        cfg = config.from_json(f.read())
+    if eval_episodes is not None:
+        cfg = dataclasses.replace(cfg, eval_episodes=eval_episodes)
+    ds = data.load_dataset(ensure_dataset(cfg))
+    tr = Trainer(cfg, obs_dim=int(ds.observations.shape[-1]), act_dim=int(ds.actions.shape[-1]))
+    template = tr.init(seed_keys(cfg), tr.geometry(ds))
+    ckpt = Checkpoints(os.path.join(run_dir, 'checkpoints'))
+    states, step = ckpt.restore(template, step)
+    ckpt.close()
+    return cfg, tr, states, step
+
+
+def evaluate_run(run_dir: str, eval_episodes: int | None = None, step: int | None = None,
+                 ogbench: bool = False) -> dict:
+    cfg, tr, states, step = restore_run(run_dir, eval_episodes, step)
+    if ogbench:
+        ev = _ogbench_eval(cfg, tr, states)
+        cfg = dataclasses.replace(cfg, seeds=1)
+    else:
+        ev = jax.device_get(tr.evaluate(states, eval_keys(seed_keys(cfg), step + 1)))
+    res = summarize(cfg, ev, step, tr.env.num_tasks)
+    res['backend'] = 'ogbench' if ogbench else 'mjx'
+    atomic_write(os.path.join(run_dir, f'eval-{res["backend"]}-{step}.json'), json.dumps(res, indent=1))
+    return res
+
+
+def _ogbench_eval(cfg, tr, states):
+    """Seed 0's deterministic policy in OGBench's gymnasium env, stepped on the CPU."""
+    try:
+        import gymnasium
+        import ogbench  # noqa: F401  (registers the envs)
+    except ImportError as e:
+        raise ValueError('--ogbench needs the parity extra: pip install -e ".[parity]"') from e
+    body, maze, _ = config.parse_env_name(cfg.env)
+    env = gymnasium.make(f'{body}maze-{maze}-v0', max_episode_steps=tr.env.cfg.episode_length)
+    agent = jax.tree.map(lambda x: x[0], states.agent)
+    act = jax.jit(lambda o, g: agent.sample_actions(o, g, jax.random.PRNGKey(0), temperature=0.0))
+    per_task = np.zeros((1, tr.env.num_tasks))
+    for t in range(tr.env.num_tasks):
+        wins = 0
+        for ep in range(cfg.eval_episodes):
+            ob, info = env.reset(seed=ep, options=dict(task_id=t + 1))
+            goal, done = info['goal'], False
+            while not done:
+                a = np.clip(np.asarray(act(ob.astype(np.float32), goal.astype(np.float32))), -1, 1)
+                ob, _, term, trunc, info = env.step(a)
+                done = term or trunc
+            wins += info['success'] > 0
+        per_task[0, t] = wins / cfg.eval_episodes
+    return dict(per_task=per_task, success=per_task.mean(axis=1))

@@ -1,0 +1,148 @@
+"""Small generic flax modules shared by the agents (OGBench-style MLPs, ensembles, actors).
+
+Every module has a `dtype` field: the compute dtype of its matmuls and layer norms
+(e.g. bfloat16). Parameters always stay float32, and the scalar outputs that enter a
+loss (values, Gaussian means) are cast back to float32.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Optional, Sequence
+
+import flax
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+Dtype = Any
+
+
+def _out_dtype(dtype):
+    # bfloat16 compute -> float32 outputs; float64 (tests under x64) stays float64.
+    return jnp.promote_types(dtype, jnp.float32)
+
+
+def default_init(scale: float = 1.0):
+    return nn.initializers.variance_scaling(scale, 'fan_avg', 'uniform')
+
+
+def ensemblize(cls, num: int, in_axes=None, out_axes=0):
+    """`num` independent copies of `cls` stacked on a leading axis (params split per copy)."""
+    return nn.vmap(cls, variable_axes={'params': 0}, split_rngs={'params': True},
+                   in_axes=in_axes, out_axes=out_axes, axis_size=num)
+
+
+class MLP(nn.Module):
+    """Dense -> GELU -> LayerNorm per hidden layer; `hidden_dims` includes the output size."""
+
+    hidden_dims: Sequence[int]
+    activate_final: bool = False
+    layer_norm: bool = False
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        x = x.astype(self.dtype)
+        for i, size in enumerate(self.hidden_dims):
+            x = nn.Dense(size, kernel_init=default_init(), dtype=self.dtype, param_dtype=jnp.float32)(x)
+            if i + 1 < len(self.hidden_dims) or self.activate_final:
+                x = nn.gelu(x)
+                if self.layer_norm:
+                    x = nn.LayerNorm(dtype=self.dtype, param_dtype=jnp.float32)(x)
+        return x
+
+
+class LengthNormalize(nn.Module):
+    """Project onto the sphere of radius sqrt(dim) (computed in at least float32)."""
+
+    @nn.compact
+    def __call__(self, x):
+        x = x.astype(_out_dtype(x.dtype))
+        return x / jnp.linalg.norm(x, axis=-1, keepdims=True) * math.sqrt(x.shape[-1])
+
+
+class GoalRep(nn.Module):
+    """phi(x): MLP to `rep_dim`, then length-normalised. HIQL feeds it concat(s, g)."""
+
+    hidden_dims: Sequence[int]
+    rep_dim: int
+    layer_norm: bool = True
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        x = MLP((*self.hidden_dims, self.rep_dim), activate_final=False, layer_norm=self.layer_norm,
+                dtype=self.dtype)(x)
+        return LengthNormalize()(x)
+
+
+class GCValue(nn.Module):
+    """Ensemble of value heads V_h(s, z) with z = phi([s; g]) if `rep_dim` is set, else z = g.
+
+    `__call__(s, g)` returns [num_heads, ...] float32; `rep(s, g)` returns phi([s; g]).
+    With a representation, the MLP of phi uses `hidden_dims` too (as OGBench's HIQL).
+    """
+
+    hidden_dims: Sequence[int]
+    rep_dim: Optional[int] = None
+    num_heads: int = 2
+    layer_norm: bool = True
+    dtype: Dtype = jnp.float32
+
+    def setup(self):
+        if self.rep_dim is not None:
+            self.goal_rep = GoalRep(self.hidden_dims, self.rep_dim, layer_norm=self.layer_norm, dtype=self.dtype)
+        heads = ensemblize(MLP, self.num_heads)
+        self.heads = heads((*self.hidden_dims, 1), activate_final=False, layer_norm=self.layer_norm,
+                           dtype=self.dtype)
+
+    def rep(self, observations, goals):
+        return self.goal_rep(jnp.concatenate([observations, goals], axis=-1))
+
+    def __call__(self, observations, goals):
+        z = goals if self.rep_dim is None else self.rep(observations, goals)
+        v = self.heads(jnp.concatenate([observations, z.astype(observations.dtype)], axis=-1))
+        return v[..., 0].astype(_out_dtype(self.dtype))
+
+
+class Gaussian(flax.struct.PyTreeNode):
+    """Diagonal Gaussian over the last axis."""
+
+    mean: jnp.ndarray
+    log_std: jnp.ndarray
+
+    def log_prob(self, x):
+        z = (x - self.mean) * jnp.exp(-self.log_std)
+        return jnp.sum(-0.5 * z * z - self.log_std - 0.5 * math.log(2 * math.pi), axis=-1)
+
+    def mode(self):
+        return self.mean
+
+    def sample(self, key, temperature=1.0):
+        """mean + temperature * std * eps; temperature 0 gives the mode (key may then be None)."""
+        if key is None:
+            return self.mean
+        eps = jax.random.normal(key, self.mean.shape, self.mean.dtype)
+        return self.mean + temperature * jnp.exp(self.log_std) * eps
+
+
+class GCActor(nn.Module):
+    """Gaussian actor with constant std 1 (log_std = 0): mean = Dense(MLP(x)).
+
+    `__call__(x)` takes the already assembled input (e.g. concat(s, g)) and returns a
+    `Gaussian`. The output layer uses a 1e-2 init scale, as OGBench's.
+    """
+
+    hidden_dims: Sequence[int]
+    action_dim: int
+    layer_norm: bool = False
+    final_init_scale: float = 1e-2
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        h = MLP(self.hidden_dims, activate_final=True, layer_norm=self.layer_norm, dtype=self.dtype)(x)
+        mean = nn.Dense(self.action_dim, kernel_init=default_init(self.final_init_scale), dtype=self.dtype,
+                        param_dtype=jnp.float32)(h).astype(_out_dtype(self.dtype))
+        return Gaussian(mean=mean, log_std=jnp.zeros_like(mean))

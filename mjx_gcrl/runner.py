@@ -1,0 +1,166 @@
+"""The host loop: dataset on disk -> chunks of compiled updates -> logs, checkpoints, results.
+
+Run directory layout: config.json, metrics.csv (one row per chunk and seed), eval.csv (one
+row per evaluation and seed), tb/ (TensorBoard events, seed means), checkpoints/ (orbax),
+results.json (final success per task: mean and std over seeds, with the config).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import time
+
+import jax
+import numpy as np
+
+from mjx_gcrl import collect, config, data
+from mjx_gcrl.checkpoint import Checkpoints
+from mjx_gcrl.config import TrainConfig
+from mjx_gcrl.trainer import Trainer, eval_keys, seed_keys
+
+
+class TrainingError(RuntimeError):
+    """Training cannot continue (e.g. non-finite losses); the last checkpoint is kept."""
+
+
+def atomic_write(path: str, text: str) -> None:
+    tmp = f'{path}.tmp{os.getpid()}'
+    with open(tmp, 'w') as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def ensure_dataset(cfg: TrainConfig, log=print) -> str:
+    path = os.path.join(cfg.dataset_dir, collect.file_stem(cfg.env) + '.npz')
+    if not os.path.isfile(path):
+        log(f'{path} not found: generating it with MJX (collect.py --dataset {cfg.env})')
+        collect.write_dataset(cfg.env, cfg.dataset_dir, num_episodes=cfg.num_episodes, log=log)
+    return path
+
+
+def _truncate_csv(path: str, max_step: int) -> None:
+    """On resume, drop rows written after the checkpoint we restart from."""
+    if not os.path.isfile(path):
+        return
+    with open(path) as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return
+    keep = [rows[0]] + [r for r in rows[1:] if int(r[0]) <= max_step]
+    atomic_write(path, ''.join(','.join(r) + '\n' for r in keep))
+
+
+def _append_rows(path: str, header: list[str], rows: list[list]) -> None:
+    new = not os.path.isfile(path)
+    with open(path, 'a') as f:
+        if new:
+            f.write(','.join(header) + '\n')
+        for r in rows:
+            f.write(','.join(str(x) for x in r) + '\n')
+
+
+def summarize(cfg: TrainConfig, ev: dict, step: int, num_tasks: int) -> dict:
+    per_task = np.asarray(ev['per_task'])  # [S, T]
+    overall = per_task.mean(axis=1)
+    return dict(
+        env=cfg.env, agent=cfg.agent, step=int(step), seeds=cfg.seeds,
+        success_mean=float(overall.mean()), success_std=float(overall.std()),
+        per_seed=[float(x) for x in overall],
+        tasks={f'task{t + 1}': dict(mean=float(per_task[:, t].mean()), std=float(per_task[:, t].std()))
+               for t in range(num_tasks)},
+        config=json.loads(config.to_json(cfg)))
+
+
+def train_run(cfg: TrainConfig, log=print) -> dict:
+    resuming = cfg.resume is not None
+    if resuming:
+        run_dir = cfg.resume
+        cfg_path = os.path.join(run_dir, 'config.json')
+        if not os.path.isfile(cfg_path):
+            raise FileNotFoundError(f'--resume {run_dir}: no config.json there, so it is not a run directory')
+        with open(cfg_path) as f:
+            cfg = dataclasses.replace(config.from_json(f.read()), resume=None, progress=cfg.progress)
+    else:
+        config.check(cfg)
+        run_dir = cfg.run_dir or os.path.join('runs', f'{cfg.env}-{cfg.agent}-{time.strftime("%Y%m%d-%H%M%S")}')
+        if os.path.isdir(os.path.join(run_dir, 'checkpoints')) and os.listdir(os.path.join(run_dir, 'checkpoints')):
+            raise FileExistsError(f'{run_dir} already holds a run; continue it with --resume {run_dir} '
+                                  'or choose another --run-dir')
+    os.makedirs(run_dir, exist_ok=True)
+    cfg = dataclasses.replace(cfg, run_dir=run_dir)
+
+    ds = data.load_dataset(ensure_dataset(cfg, log))
+    tr = Trainer(cfg, obs_dim=int(ds.observations.shape[-1]), act_dim=int(ds.actions.shape[-1]))
+    if not resuming:
+        atomic_write(os.path.join(run_dir, 'config.json'), json.dumps(dict(
+            train=json.loads(config.to_json(cfg)), agent=json.loads(config.to_json(tr.agent_cfg)),
+            sampler=json.loads(config.to_json(tr.sampler_cfg))), indent=1))
+    keys = seed_keys(cfg)
+    states = tr.init(keys, tr.geometry(ds))
+    ckpt = Checkpoints(os.path.join(run_dir, 'checkpoints'))
+    step = 0
+    if resuming and ckpt.latest_step() is not None:
+        states, step = ckpt.restore(states)
+        log(f'resumed {run_dir} at step {step}')
+    for name in ('metrics.csv', 'eval.csv'):
+        _truncate_csv(os.path.join(run_dir, name), step)
+
+    tb = _tensorboard(run_dir)
+    bar = _progress(cfg, step)
+    t0, summary = time.perf_counter(), None
+    metric_names = None
+    while step < cfg.train_steps:
+        states, metrics = tr.run_chunk(states, ds)
+        metrics = jax.device_get(metrics)
+        step += tr.chunk
+        if int(np.sum(metrics['nonfinite'])):
+            raise TrainingError(f'non-finite losses in the chunk ending at step {step} (seeds '
+                                f'{np.nonzero(metrics["nonfinite"])[0].tolist()}); nothing of this chunk was saved, '
+                                f'the last checkpoint ({ckpt.latest_step()}) is intact in {run_dir}/checkpoints. '
+                                'Lower the learning rate or check the dataset.')
+        metric_names = metric_names or sorted(k for k in metrics if k != 'nonfinite')
+        _append_rows(os.path.join(run_dir, 'metrics.csv'), ['step', 'seed'] + metric_names,
+                     [[step, cfg.seed + s] + [f'{float(metrics[k][s]):.6g}' for k in metric_names]
+                      for s in range(cfg.seeds)])
+        for k in metric_names:
+            tb and tb.add_scalar(k, float(np.mean(metrics[k])), step)
+        if step % cfg.eval_interval == 0 or step == cfg.train_steps:
+            ev = jax.device_get(tr.evaluate(states, eval_keys(keys, step)))
+            summary = summarize(cfg, ev, step, tr.env.num_tasks)
+            _append_rows(os.path.join(run_dir, 'eval.csv'),
+                         ['step', 'seed', 'success'] + [f'task{t + 1}' for t in range(tr.env.num_tasks)],
+                         [[step, cfg.seed + s, f'{float(ev["success"][s]):.4f}']
+                          + [f'{float(x):.4f}' for x in ev['per_task'][s]] for s in range(cfg.seeds)])
+            tb and tb.add_scalar('eval/success', summary['success_mean'], step)
+            ckpt.save(step, states)
+            log(f'step {step}: success {100 * summary["success_mean"]:.1f} +- {100 * summary["success_std"]:.1f} % '
+                f'({time.perf_counter() - t0:.0f} s)')
+        bar and bar.update(tr.chunk)
+    bar and bar.close()
+    tb and tb.close()
+    ckpt.close()
+    if summary is None:  # resumed a finished run: evaluate the final state again
+        summary = summarize(cfg, jax.device_get(tr.evaluate(states, eval_keys(keys, step))), step, tr.env.num_tasks)
+    summary['wall_clock_s'] = round(time.perf_counter() - t0, 1)
+    atomic_write(os.path.join(run_dir, 'results.json'), json.dumps(summary, indent=1))
+    return summary
+
+
+def _tensorboard(run_dir):
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(os.path.join(run_dir, 'tb'))
+
+
+def _progress(cfg, step):
+    if not cfg.progress:
+        return None
+    from tqdm import tqdm
+    return tqdm(total=cfg.train_steps, initial=step, unit='upd', dynamic_ncols=True)

@@ -1,0 +1,151 @@
+"""make_train: dataset -> scanned updates -> batched evaluation, vmapped over seeds.
+
+Two ways to run the same pieces:
+- `Trainer.init / run_chunk / evaluate`: compiled once each; the host loop in `train_run`
+  calls them between chunks for logs, progress and checkpoints.
+- `make_train(cfg)(keys)`: the whole run (optionally collecting the dataset first) as one
+  jitted program, for sweeps and benchmarks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from mjx_gcrl import agents, collect, config, data, eikonal, evaluate
+from mjx_gcrl.config import TrainConfig
+from mjx_gcrl.env import EnvConfig, MazeEnv
+
+
+@struct.dataclass
+class TrainState:
+    """Per-seed training state (a leading seed axis when vmapped)."""
+
+    agent: Any
+    key: jax.Array
+    step: jax.Array
+
+
+def seed_keys(cfg: TrainConfig):
+    return jnp.stack([jax.random.PRNGKey(cfg.seed + i) for i in range(cfg.seeds)])
+
+
+class Trainer:
+    """Static structure of a run: env, configs, compiled functions. No per-run state."""
+
+    def __init__(self, cfg: TrainConfig, obs_dim: int | None = None, act_dim: int | None = None):
+        self.cfg = config.check(cfg)
+        body, maze, _ = config.parse_env_name(cfg.env)
+        self.recipe = collect.load_recipe(cfg.env)
+        self.env = MazeEnv(EnvConfig(body=body, maze=maze, **(
+            {} if cfg.eval_episode_length is None else dict(episode_length=cfg.eval_episode_length))))
+        self.agent_cfg, self.sampler_cfg = config.presets(cfg)
+        self.obs_dim = obs_dim or self.env.obs_dim
+        self.act_dim = act_dim or self.env.act_dim
+        self.chunk = config.chunk_steps(cfg)
+        self._eval = evaluate.make_evaluate(self.env, cfg.eval_episodes)
+        self.init = jax.jit(self._init)
+        self.run_chunk = jax.jit(self._run_chunk)
+        self.evaluate = jax.jit(self._evaluate)
+
+    # --- pieces (pure) ------------------------------------------------------------------
+
+    def geometry(self, dataset: data.Dataset):
+        if not self.agent_cfg.eikonal.needs_geometry:
+            return None
+        return eikonal.make_geometry(self.env.maze, dataset.observations)
+
+    def _init_one(self, key, geometry):
+        k_agent, k_state = jax.random.split(key)
+        agent = agents.make_agent(self.cfg.agent, k_agent, self.obs_dim, self.act_dim, self.agent_cfg, geometry)
+        return TrainState(agent=agent, key=k_state, step=jnp.zeros((), jnp.int32))
+
+    def _init(self, keys, geometry):
+        return jax.vmap(self._init_one, in_axes=(0, None))(keys, geometry)
+
+    def _chunk_one(self, state: TrainState, dataset: data.Dataset, num_steps: int):
+        def body(carry, _):
+            agent, key = carry
+            key, k = jax.random.split(key)
+            batch = data.sample(k, dataset, self.cfg.batch_size, self.sampler_cfg)
+            agent, info = agent.update(batch)
+            return (agent, key), info
+
+        (agent, key), infos = jax.lax.scan(body, (state.agent, state.key), None, length=num_steps)
+        metrics = jax.tree.map(jnp.mean, infos)
+        metrics['nonfinite'] = sum(jnp.sum(~jnp.isfinite(v)) for v in jax.tree.leaves(infos))
+        return TrainState(agent=agent, key=key, step=state.step + num_steps), metrics
+
+    def _run_chunk(self, states, dataset):
+        return jax.vmap(self._chunk_one, in_axes=(0, None, None))(states, dataset, self.chunk)
+
+    def _evaluate_one(self, state: TrainState, key):
+        def policy(obs, goal, k):
+            return state.agent.sample_actions(obs, goal, k, temperature=0.0)
+        return self._eval(policy, key)
+
+    def _evaluate(self, states, keys):
+        """keys: [S] per-seed evaluation keys (see eval_keys)."""
+        return jax.vmap(self._evaluate_one)(states, keys)
+
+
+def eval_keys(seed_keys_, step):
+    """Evaluation keys depend only on each seed's key and the step, so seed k of a
+    multi-seed run evaluates exactly like a single-seed run of that seed."""
+    return jax.vmap(lambda k: jax.random.fold_in(jax.random.fold_in(k, 7), step))(seed_keys_)
+
+
+def make_train(cfg: TrainConfig, collect_dataset: bool = True, num_episodes: int | None = None):
+    """The whole run as one pure function `train(keys [S], dataset=None) -> (states, evals)`.
+
+    With `collect_dataset`, the dataset is generated inside the same program from the
+    card's recipe (its own seed, so every training seed sees the same data); otherwise
+    pass a Dataset. `evals` has one entry per eval_interval (plus the end)."""
+    tr = Trainer(cfg)
+    n_chunks_per_eval = max(1, cfg.eval_interval // tr.chunk)
+    n_evals = -(-cfg.train_steps // (tr.chunk * n_chunks_per_eval))
+    collector = collect.make_collect_episodes(tr.env, tr.recipe)
+    n_eps = num_episodes or tr.recipe.num_episodes
+
+    def train(keys, dataset=None):
+        if dataset is None:
+            if not collect_dataset:
+                raise ValueError('make_train: pass a dataset or set collect_dataset=True')
+            rec = collector(jax.random.split(jax.random.PRNGKey(tr.recipe.seed), n_eps))
+            dataset = dataset_from_episodes(rec)
+        states = tr._init(keys, tr.geometry(dataset))
+
+        def period(states, _):
+            states, metrics = jax.lax.scan(lambda s, _: tr._run_chunk(s, dataset), states, None,
+                                           length=n_chunks_per_eval)
+            ev = tr._evaluate(states, eval_keys(keys, states.step[0]))
+            return states, (ev, jax.tree.map(lambda m: m[-1], metrics))
+
+        states, (evals, metrics) = jax.lax.scan(period, states, None, length=n_evals)
+        return states, evals, metrics
+
+    return tr, train
+
+
+def dataset_from_episodes(rec) -> data.Dataset:
+    """[E, T, ...] episode arrays from a collector -> the transitions Dataset, on device.
+
+    Same semantics as data.dataset_from_arrays on the saved file (the last step of each
+    episode is only a next_observation)."""
+    obs = rec['observations']
+    e, t = obs.shape[:2]
+    flat = lambda x: x.reshape(e * (t - 1), *x.shape[2:])
+    idx = jnp.arange(e * (t - 1))
+    traj_end = (idx // (t - 1)) * (t - 1) + (t - 2)
+    terminals = (idx == traj_end).astype(jnp.float32)
+    return data.Dataset(observations=flat(obs[:, :-1]), next_observations=flat(obs[:, 1:]),
+                        actions=flat(rec['actions'][:, :-1]), terminals=terminals,
+                        traj_end=traj_end.astype(jnp.int32))

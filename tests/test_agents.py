@@ -1,0 +1,241 @@
+"""HIQL / GCIVL: losses against numpy, one jitted update, vmapped seeds, sampling, overfitting."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_gcrl.agents import AGENTS, GCIVLAgent, HIQLAgent, agent_config, make_agent
+from mjx_gcrl.agents import hiql
+from mjx_gcrl.eikonal import EikonalConfig
+from mjx_gcrl.networks import Gaussian
+
+OBS, ACT, B = 4, 2, 16
+TINY = dict(actor_hidden_dims=(32, 32), value_hidden_dims=(32, 32))
+
+
+def make_batch(key, b=B):
+    ks = jax.random.split(key, 8)
+    obs = jax.random.normal(ks[0], (b, OBS))
+    at_goal = jnp.arange(b) % 4 == 0
+    goals = jnp.where(at_goal[:, None], obs, jax.random.normal(ks[1], (b, OBS)))
+    return {'observations': obs, 'next_observations': obs + 0.1 * jax.random.normal(ks[2], (b, OBS)),
+            'actions': jnp.tanh(jax.random.normal(ks[3], (b, ACT))), 'value_goals': goals,
+            'rewards': jnp.where(at_goal, 0.0, -1.0), 'masks': jnp.where(at_goal, 0.0, 1.0),
+            'actor_goals': jax.random.normal(ks[4], (b, OBS)), 'low_actor_goals': jax.random.normal(ks[5], (b, OBS)),
+            'high_actor_goals': jax.random.normal(ks[6], (b, OBS)),
+            'high_actor_targets': jax.random.normal(ks[7], (b, OBS))}
+
+
+def np_expectile(adv, diff, tau):
+    return np.where(adv >= 0, tau, 1 - tau) * diff ** 2
+
+
+def np_log_normal(x, mean):
+    return np.sum(-0.5 * (x - mean) ** 2 - 0.5 * np.log(2 * np.pi), -1)
+
+
+# ----------------------------------------------------------------------------------------
+# Array-level losses.
+
+
+def test_expectile_and_ivl_loss_against_numpy():
+    v = np.array([[-1.0, -2.0, -3.0], [-1.5, -2.5, -2.0]])
+    next_v_t = np.array([[-0.5, -1.0, -4.0], [-0.2, -1.5, -3.0]])
+    v_t = np.array([[-1.2, -1.0, -3.5], [-0.8, -2.0, -3.1]])
+    r, m, gamma, tau = np.array([-1.0, -1.0, 0.0]), np.array([1.0, 1.0, 0.0]), 0.9, 0.7
+    loss, info = hiql.ivl_value_loss(jnp.array(v), jnp.array(next_v_t), jnp.array(v_t), jnp.array(r),
+                                     jnp.array(m), gamma, tau)
+    q = r + gamma * m * next_v_t.min(0)
+    adv = q - v_t.mean(0)
+    expect = sum(np_expectile(adv, r + gamma * m * next_v_t[h] - v[h], tau).mean() for h in range(2))
+    assert (adv >= 0).any() and (adv < 0).any()  # both branches of the expectile weight are used
+    np.testing.assert_allclose(loss, expect, rtol=1e-6)
+    np.testing.assert_allclose(info['adv_mean'], adv.mean(), rtol=1e-6)
+    np.testing.assert_allclose(hiql.expectile_loss(jnp.array([1.0, -1.0]), jnp.array([2.0, 2.0]), 0.9),
+                               [0.9 * 4, 0.1 * 4], rtol=1e-6)
+
+
+def test_awr_weights_and_loss_against_numpy():
+    v = np.array([[0.0, -1.0, -2.0, 0.0], [0.0, -1.0, -1.0, 0.0]])
+    nv = np.array([[1.0, -1.0, -1.0, 10.0], [0.0, -2.0, 0.0, 10.0]])
+    w, adv = hiql.awr_weights(jnp.array(v), jnp.array(nv), 3.0)
+    adv_np = nv.mean(0) - v.mean(0)
+    np.testing.assert_allclose(adv, adv_np, rtol=1e-6)
+    np.testing.assert_allclose(w, np.minimum(np.exp(3.0 * adv_np), 100.0), rtol=1e-6)
+    assert float(w[3]) == 100.0
+    logp = np.array([-1.0, -2.0, -0.5, -3.0])
+    np.testing.assert_allclose(hiql.awr_loss(w, jnp.array(logp)), -np.mean(np.asarray(w) * logp), rtol=1e-6)
+
+
+def test_gaussian():
+    mean = jnp.array([[0.5, -0.5], [0.0, 1.0]])
+    dist = Gaussian(mean=mean, log_std=jnp.zeros_like(mean))
+    x = np.array([[0.0, 0.0], [1.0, 1.0]])
+    np.testing.assert_allclose(dist.log_prob(jnp.array(x)), np_log_normal(x, np.asarray(mean)), rtol=1e-6)
+    np.testing.assert_array_equal(dist.sample(jax.random.PRNGKey(0), 0.0), mean)
+    s = dist.sample(jax.random.PRNGKey(0), 1.0)
+    assert s.shape == mean.shape and not np.allclose(s, mean)
+
+
+# ----------------------------------------------------------------------------------------
+# Losses of the agents with hand-set network outputs.
+
+
+def _constant_heads(value_params, c):
+    """Zero the last layer of the value heads and set their biases: V_h = c_h."""
+    last = max(k for k in value_params['heads'] if k.startswith('Dense'))
+    head = dict(value_params['heads'])
+    head[last] = {'kernel': jnp.zeros_like(head[last]['kernel']), 'bias': jnp.array(c, jnp.float32)[:, None]}
+    return {**value_params, 'heads': head}
+
+
+GCIVL = agent_config('gcivl', **TINY)
+create_gcivl = jax.jit(lambda k: GCIVLAgent.create(k, OBS, ACT, GCIVL))
+
+
+def test_gcivl_losses_with_hand_set_networks():
+    agent = create_gcivl(jax.random.PRNGKey(0))
+    mean = np.array([0.3, -0.2], np.float32)
+    actor = dict(agent.params['actor'])
+    actor['Dense_0'] = {'kernel': jnp.zeros_like(actor['Dense_0']['kernel']), 'bias': jnp.array(mean)}
+    params = {'value': _constant_heads(agent.params['value'], [-2.0, -3.0]),
+              'target_value': _constant_heads(agent.params['target_value'], [-1.0, -4.0]), 'actor': actor}
+    agent = agent.replace(params=params)
+    batch = make_batch(jax.random.PRNGKey(1))
+    losses = jax.jit(lambda a, b: (a.value_loss(b, a.params), a.actor_loss(b, a.params)))
+    (v_loss, _), (a_loss, a_info) = losses(agent, batch)
+    r, m = np.asarray(batch['rewards']), np.asarray(batch['masks'])
+    q = r + 0.99 * m * -4.0
+    adv = q - (-2.5)
+    expect = (np_expectile(adv, r + 0.99 * m * -1.0 - -2.0, 0.9).mean()
+              + np_expectile(adv, r + 0.99 * m * -4.0 - -3.0, 0.9).mean())
+    np.testing.assert_allclose(v_loss, expect, rtol=1e-5)
+    # Constant V: advantage 0, weights exp(0) = 1, the loss is plain behaviour cloning.
+    np.testing.assert_allclose(a_info['weight_mean'], 1.0, rtol=1e-6)
+    expect = -np.mean(np_log_normal(np.asarray(batch['actions']), mean))
+    np.testing.assert_allclose(a_loss, expect, rtol=1e-5)
+
+
+# ----------------------------------------------------------------------------------------
+# Updates.
+
+PI_HIQL = agent_config('pi-hiql', **TINY)
+create_pi_hiql = jax.jit(lambda k: HIQLAgent.create(k, OBS, ACT, PI_HIQL))
+update = jax.jit(lambda agent, batch: agent.update(batch))
+
+
+def _assert_finite(info):
+    for k, v in info.items():
+        assert np.isfinite(np.asarray(v)).all(), k
+
+
+def test_pi_hiql_update_under_jit():
+    agent = create_pi_hiql(jax.random.PRNGKey(0))
+    new, info = update(agent, make_batch(jax.random.PRNGKey(1)))
+    _assert_finite(info)
+    assert {'value/loss', 'low_actor/loss', 'high_actor/loss', 'eikonal/loss', 'eikonal/residual_mean',
+            'eikonal/grad_norm_mean'} <= set(info)
+    assert float(info['eikonal/loss']) > 0
+    old, cur = jax.device_get(agent.params), jax.device_get(new.params)  # numpy: no eager dispatch
+    for name in ('value', 'low_actor', 'high_actor'):
+        diffs = jax.tree_util.tree_map(lambda a, b: np.abs(a - b).max(), old[name], cur[name])
+        assert max(jax.tree_util.tree_leaves(diffs)) > 0, name
+    # Target starts as a copy and moves by tau towards the freshly updated value net.
+    jax.tree_util.tree_map(lambda o, v, t: np.testing.assert_allclose(t, o + 0.005 * (v - o), rtol=1e-6, atol=1e-7),
+                           old['target_value'], cur['value'], cur['target_value'])
+    assert not np.array_equal(agent.rng, new.rng)
+
+
+def test_vmapped_seeds_equal_separate_updates():
+    keys = jax.random.split(jax.random.PRNGKey(2), 3)
+    batches = [make_batch(k) for k in jax.random.split(jax.random.PRNGKey(3), 3)]
+    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *batches)
+    agents = jax.jit(jax.vmap(lambda k: HIQLAgent.create(k, OBS, ACT, PI_HIQL)))(keys)
+    new, info = jax.device_get(jax.jit(jax.vmap(lambda a, b: a.update(b)))(agents, stacked))
+    agents = jax.device_get(agents)
+    for i in range(3):
+        single = create_pi_hiql(keys[i])
+        ref, ref_info = jax.device_get(update(single, batches[i]))
+        single = jax.device_get(single)
+        jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a[i], b, rtol=1e-6, atol=1e-7), agents, single)
+        jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a[i], b, rtol=1e-4, atol=1e-6), new, ref)
+        for k in ref_info:
+            np.testing.assert_allclose(info[k][i], ref_info[k], rtol=1e-4, atol=1e-6, err_msg=k)
+
+
+def test_gcivl_update_under_jit():
+    agent = create_gcivl(jax.random.PRNGKey(4))
+    new, info = jax.device_get(jax.jit(lambda a, b: a.update(b))(agent, make_batch(jax.random.PRNGKey(5))))
+    _assert_finite(info)
+    assert 'eikonal/loss' not in info and {'value/loss', 'actor/loss'} <= set(info)
+    old = jax.device_get(agent.params)
+    jax.tree_util.tree_map(lambda o, v, t: np.testing.assert_allclose(t, o + 0.005 * (v - o), rtol=1e-6, atol=1e-7),
+                           old['target_value'], new.params['value'], new.params['target_value'])
+
+
+def test_sample_actions():
+    agent = create_pi_hiql(jax.random.PRNGKey(6))
+    # Push the low actor's means outside [-1, 1] to see the clipping.
+    low = dict(agent.params['low_actor'])
+    low['Dense_0'] = {**low['Dense_0'], 'bias': jnp.array([5.0, -5.0])}
+    agent = agent.replace(params={**agent.params, 'low_actor': low})
+    batch = make_batch(jax.random.PRNGKey(7))
+    obs, goals = batch['observations'], batch['value_goals']
+    sample = jax.jit(lambda a, o, g, k, t: a.sample_actions(o, g, k, t))
+    a = sample(agent, obs, goals, jax.random.PRNGKey(0), 0.0)
+    assert a.shape == (B, ACT)
+    np.testing.assert_allclose(a, np.tile([1.0, -1.0], (B, 1)))
+    assert sample(agent, obs[0], goals[0], jax.random.PRNGKey(0), 1.0).shape == (ACT,)
+    plain = create_pi_hiql(jax.random.PRNGKey(6))
+    a0 = sample(plain, obs, goals, jax.random.PRNGKey(0), 0.0)
+    np.testing.assert_array_equal(a0, sample(plain, obs, goals, jax.random.PRNGKey(1), 0.0))  # mode
+    np.testing.assert_allclose(a0, plain.sample_actions(obs, goals), atol=1e-6)  # key None = mode (eager)
+    a1 = sample(plain, obs, goals, jax.random.PRNGKey(0), 1.0)
+    assert np.all(np.abs(a1) <= 1.0) and not np.allclose(a0, a1)
+    gcivl = make_agent('gcivl', jax.random.PRNGKey(0), OBS, ACT, GCIVL)
+    assert gcivl.sample_actions(obs[0], goals[0]).shape == (ACT,)
+
+
+def test_hiql_value_loss_decreases_on_a_fixed_batch():
+    cfg = agent_config('hiql', **TINY)
+    agent = jax.jit(lambda k: HIQLAgent.create(k, OBS, ACT, cfg))(jax.random.PRNGKey(8))
+    batch = make_batch(jax.random.PRNGKey(9), b=64)
+
+    @jax.jit
+    def train(agent):
+        def step(a, _):
+            a, info = a.update(batch)
+            return a, info['value/loss']
+        return jax.lax.scan(step, agent, None, length=100)
+
+    _, losses = train(agent)
+    losses = np.asarray(losses)
+    assert np.isfinite(losses).all()
+    assert losses[-10:].mean() < 0.5 * losses[:5].mean(), losses[[0, 50, 99]]
+
+
+# ----------------------------------------------------------------------------------------
+# Registry.
+
+
+def test_registry():
+    assert set(AGENTS) == {'hiql', 'pi-hiql', 'gcivl', 'pi-gcivl'}
+    for name in ('pi-hiql', 'pi-gcivl'):
+        eik = AGENTS[name][1].eikonal
+        assert eik.weight == 1.0 and eik.speed == 'constant'
+    assert AGENTS['hiql'][1].eikonal.weight == 0 and AGENTS['gcivl'][1].expectile == 0.9
+    with pytest.raises(ValueError, match='gcivl, hiql, pi-gcivl, pi-hiql'):
+        make_agent('iql', jax.random.PRNGKey(0), OBS, ACT)
+    cfg = agent_config('pi-hiql', value_hidden_dims=[8], eikonal={'speed': 'linear'})
+    assert cfg.value_hidden_dims == (8,) and cfg.eikonal.weight == 1.0 and cfg.eikonal.speed == 'linear'
+    with pytest.raises(ValueError, match='no field'):
+        agent_config('hiql', alpha=3.0)
+    with pytest.raises(ValueError, match='obs_dim'):
+        make_agent('pi-hiql', jax.random.PRNGKey(0), OBS, ACT, agent_config('pi-hiql', eikonal={'obstacle': True}),
+                   geometry=object())
+    with pytest.raises(ValueError, match='SpeedGeometry'):
+        make_agent('pi-gcivl', jax.random.PRNGKey(0), OBS, ACT, agent_config('pi-gcivl', eikonal={'speed': 'linear'}))
+    assert math.isclose(AGENTS['hiql'][1].lr, 3e-4)

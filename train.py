@@ -1,0 +1,29 @@
+"""Train an offline goal-conditioned agent (default: Pi-HIQL on pointmaze-medium-navigate).
+
+A missing dataset is generated first with MJX. Examples:
+  python train.py
+  python train.py --env pointmaze-large-stitch --agent hiql --seeds 8
+  python train.py --resume runs/<run>
+"""
+
+import sys
+
+import tyro
+
+from mjx_gcrl.config import TrainConfig
+
+
+def main(argv=None):
+    cfg = tyro.cli(TrainConfig, args=argv)
+    from mjx_gcrl.runner import train_run  # import jax only after --help has been served
+
+    try:
+        res = train_run(cfg)
+    except (ValueError, FileNotFoundError, FileExistsError) as e:
+        sys.exit(f'error: {e}')
+    print(f"{res['env']} {res['agent']}: success {100 * res['success_mean']:.1f} +- {100 * res['success_std']:.1f} % "
+          f"over {res['seeds']} seed(s) at step {res['step']} -> {res['config']['run_dir']}/results.json")
+
+
+if __name__ == '__main__':
+    main()
