@@ -35,9 +35,12 @@ def main():
     p.add_argument('--walls', nargs='+', default=['local', 'merged', 'cells'])
     p.add_argument('--integrators', nargs='+', default=['rk4'])
     p.add_argument('--episodes', type=int, default=None)
-    p.add_argument('--unroll', action='store_true')
+    p.add_argument('--unroll', nargs='+', type=int, default=[0])
+    p.add_argument('--steps', type=int, default=None, help='override the episode length (time scales linearly)')
     a = p.parse_args()
     recipe = collect.load_recipe(a.dataset)
+    if a.steps:
+        recipe = dataclasses.replace(recipe, episode_steps=a.steps)
     n = a.episodes or recipe.num_episodes
     rows = []
     if a.ogbench_steps:
@@ -48,14 +51,16 @@ def main():
         except ImportError:
             sps = None
     for walls in a.walls:
-        for integ in a.integrators:
-            env = MazeEnv(EnvConfig(maze=recipe.maze, walls=walls, integrator=integ, unroll_substeps=a.unroll))
+      for integ in a.integrators:
+        for unroll in a.unroll:
+            env = MazeEnv(EnvConfig(maze=recipe.maze, walls=walls, integrator=integ, unroll_substeps=bool(unroll)))
             fn = jax.jit(collect.make_collect_episodes(env, recipe))
             keys = jax.random.split(jax.random.PRNGKey(0), n)
             first, best, out = timed(fn, keys, repeats=2)
             tps = n * recipe.episode_steps / best
-            rows.append([f'MJX walls={walls} {integ}', len(env.mj_model.geom_bodyid), f'{first - best:.1f}',
+            rows.append([f'MJX walls={walls} {integ}' + (' unrolled' if unroll else ''), len(env.mj_model.geom_bodyid), f'{first - best:.1f}',
                          f'{best:.2f}', f'{tps:,.0f}', f'{tps / sps:.1f}x' if sps else '-'])
+            print(rows[-1], flush=True)
     table(f'{a.dataset}: {n} episodes x {recipe.episode_steps} steps on {jax.devices()[0].device_kind}',
           ['collector', 'geoms', 'compile s', 'run s', 'transitions/s', 'vs ogbench'], rows, 'bench_collect.md')
 

@@ -27,6 +27,7 @@ def main():
         eps = s * tr.env.num_tasks * a.episodes
         rows.append([s, eps, tr.env.cfg.episode_length, f'{first - best:.1f}', f'{best:.2f}',
                      f'{eps * tr.env.cfg.episode_length / best:,.0f}'])
+        print(rows[-1], flush=True)
     table(f'evaluation, {a.env} on {jax.devices()[0].device_kind} (untrained policy: every episode runs all steps)',
           ['seeds', 'episodes', 'steps', 'compile s', 'run s', 'env steps/s'], rows, 'bench_eval.md')
 

@@ -59,11 +59,14 @@ def main():
     p.add_argument('--chunk', type=int, default=1000)
     p.add_argument('--host-updates', type=int, default=300)
     p.add_argument('--dataset-dir', default='datasets')
+    p.add_argument('--num-episodes', type=int, default=200)
+    p.add_argument('--configs', nargs='+', default=['float32:1', 'float32:8', 'bfloat16:8'])
     a = p.parse_args()
     path = os.path.join(a.dataset_dir, collect.file_stem(a.env) + '.npz')
-    if not os.path.isfile(path):
-        collect.write_dataset(a.env, a.dataset_dir)
-    ds = data.load_dataset(path)
+    if os.path.isfile(path):
+        ds = data.load_dataset(path)
+    else:  # throughput barely depends on the dataset size: generate a small one in memory
+        ds = data.dataset_from_arrays(collect.collect(collect.load_recipe(a.env), num_episodes=a.num_episodes))
     host = {k: np.asarray(v) for k, v in dataclasses.asdict(ds).items()}
     rows = []
     for agent in a.agents:
@@ -82,8 +85,10 @@ def main():
         jax.block_until_ready(one)
         base = a.host_updates / (time.perf_counter() - t0)
         rows.append([agent, 'host loop (baseline)', 'float32', 1, f'{base:,.0f}', f'{base:,.0f}', '1.0x'])
-        for dtype in a.dtypes:
-            for s in a.seeds:
+        print(rows[-1], flush=True)
+        for spec in a.configs:
+                dtype, s = spec.split(':')
+                s = int(s)
                 cfg = dataclasses.replace(cfg, seeds=s, dtype=dtype)
                 tr = Trainer(cfg)
                 st = tr.init(seed_keys(cfg), tr.geometry(ds))
@@ -97,6 +102,7 @@ def main():
                 ups = a.chunk / (time.perf_counter() - t0)
                 rows.append([agent, f'scan x{a.chunk} (compile {comp:.0f} s)', dtype, s, f'{ups:,.0f}',
                              f'{ups * s:,.0f}', f'{ups * s / base:.1f}x'])
+                print(rows[-1], flush=True)
     table(f'training throughput, {a.env}, batch 1024, on {jax.devices()[0].device_kind}',
           ['agent', 'loop', 'dtype', 'seeds', 'updates/s', 'seed-updates/s', 'vs host loop'], rows, 'bench_train.md')
 

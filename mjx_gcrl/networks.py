@@ -2,7 +2,7 @@
 
 Every module has a `dtype` field: the compute dtype of its matmuls and layer norms
 (e.g. bfloat16). Parameters always stay float32, and the scalar outputs that enter a
-loss (values, Gaussian means) are cast back to float32.
+loss (values, Gaussian means) come out in at least float32 (float64 under x64 tests).
 """
 
 from __future__ import annotations
@@ -80,7 +80,7 @@ class GoalRep(nn.Module):
 class GCValue(nn.Module):
     """Ensemble of value heads V_h(s, z) with z = phi([s; g]) if `rep_dim` is set, else z = g.
 
-    `__call__(s, g)` returns [num_heads, ...] float32; `rep(s, g)` returns phi([s; g]).
+    `__call__(s, g)` returns [num_heads, ...] (at least float32); `rep(s, g)` returns phi([s; g]).
     With a representation, the MLP of phi uses `hidden_dims` too (as OGBench's HIQL).
     """
 

@@ -13,7 +13,7 @@ from mjx_gcrl.eikonal import EikonalConfig
 from mjx_gcrl.networks import Gaussian
 
 OBS, ACT, B = 4, 2, 16
-TINY = dict(actor_hidden_dims=(32, 32), value_hidden_dims=(32, 32))
+TINY = dict(actor_hidden_dims=(16,), value_hidden_dims=(16,))
 
 
 def make_batch(key, b=B):
