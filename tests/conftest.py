@@ -1,0 +1,14 @@
+"""Test setup: CPU only, and a per-session compilation cache so identical programs built by
+different tests (a resumed trainer, a second env object) compile once."""
+
+import os
+import tempfile
+
+os.environ.setdefault('JAX_PLATFORMS', 'cpu')
+
+import jax  # noqa: E402
+
+_cache = os.environ.get('MJX_GCRL_TEST_CACHE') or os.path.join(tempfile.gettempdir(), 'mjx_gcrl_jax_cache')
+jax.config.update('jax_compilation_cache_dir', _cache)
+jax.config.update('jax_persistent_cache_min_compile_time_secs', 1.0)
+jax.config.update('jax_persistent_cache_min_entry_size_bytes', 0)

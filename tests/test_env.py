@@ -1,0 +1,144 @@
+"""MJX maze env: reset/step under jit, step rule, teleport, success, and parity with the
+`ogbench` package's own environments (C MuJoCo)."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from mjx_gcrl import mazes
+from mjx_gcrl.env import EnvConfig, MazeEnv, _ring_table, build_mj_model
+
+
+@pytest.fixture(scope='module')
+def teleport_env():
+    return MazeEnv(EnvConfig(maze='teleport'))
+
+
+@pytest.fixture(scope='module')
+def scenarios(teleport_env):
+    """One compiled program: reset + 40 steps for 3 scripted scenarios (vmapped)."""
+    env = teleport_env
+    m = env.maze
+    inbound = m.ij_to_xy(m.teleport_in[0])
+    init = jnp.asarray([inbound + [0.3, 0.0],            # inside an inbound teleport
+                        m.ij_to_xy((1, 1)) + [0.5, 0.0],  # cell (1,1), wall to its left: push into it
+                        m.ij_to_xy((3, 2))], jnp.float32)  # free corridor
+    goal = jnp.asarray([m.ij_to_xy((7, 1)), m.ij_to_xy((1, 1)) - [0.5, 0.0], m.ij_to_xy((1, 2))], jnp.float32)
+    acts = jnp.asarray([[0.0, 0.0], [-1.0, 0.0], [0.0, -1.0]], jnp.float32)
+
+    @jax.jit
+    def run(keys):
+        def one(key, i, g, a):
+            s0 = env.reset_to(key, i, g)
+            def body(s, _):
+                s = env.step(s, a)
+                return s, (s.obs, s.success, s.data.qvel)
+            s, traj = jax.lax.scan(body, s0, None, length=40)
+            return s0, s, traj
+        return jax.vmap(one)(keys, init, goal, acts)
+
+    return env, init, goal, run(jax.random.split(jax.random.PRNGKey(0), 3))
+
+
+def test_reset_and_step_shapes_no_nan(scenarios):
+    env, init, goal, (s0, s, (obs, success, qvel)) = scenarios
+    assert s0.obs.shape == (3, 2) and obs.shape == (3, 40, 2) and success.shape == (3, 40)
+    assert np.isfinite(np.asarray(obs)).all() and np.isfinite(np.asarray(qvel)).all()
+    # OGBench's reset: the observation is the start, the goal observation the goal; qvel ~ 0.1 N(0, 1)
+    np.testing.assert_allclose(s0.obs, init, atol=1e-6)
+    np.testing.assert_allclose(s0.goal_obs, goal, atol=1e-6)
+    assert 0 < float(jnp.abs(s0.data.qvel).max()) < 1.0
+    assert (np.asarray(s.t) == 40).all()
+
+
+def test_teleport_moves_to_an_outbound_centre(scenarios):
+    env, init, goal, (s0, s, (obs, success, qvel)) = scenarios
+    first = np.asarray(obs[0, 0])
+    outs = env.maze.ij_to_xy(env.maze.teleport_out)
+    assert np.min(np.linalg.norm(outs - first, axis=1)) < 1e-4
+
+
+def test_walls_stop_the_point_and_free_motion_is_exact(scenarios):
+    env, init, goal, (s0, s, (obs, success, qvel)) = scenarios
+    # pushed left into the wall of cell (1,0): the sphere (r 0.7) stays right of x = -2
+    x = np.asarray(obs[1, :, 0])
+    assert x.min() > -2.0 - 0.05 and x[-1] < -1.2
+    # success: the goal 0.5 left of the start is reached and flagged
+    assert bool(success[1].any())
+    # free corridor: qpos += 0.2 * action exactly until the wall is near
+    np.testing.assert_allclose(obs[2, 0], init[2] + jnp.array([0.0, -0.2]), atol=1e-5)
+
+
+def _ogbench_env(name):
+    gymnasium = pytest.importorskip('gymnasium')
+    pytest.importorskip('ogbench')
+    return gymnasium.make(f'pointmaze-{name}-v0').unwrapped
+
+
+@pytest.mark.parametrize('name', ['arena', 'medium', 'large', 'giant', 'teleport', 'tiny'])
+def test_model_matches_ogbench_on_every_layout_c_engine(name):
+    """Our MjSpec model with the 8 local wall boxes, stepped by MuJoCo's C engine, against
+    OGBench's XML with one box per wall cell: identical trajectories, walls hit included."""
+    maze = mazes.load_maze(name)
+    ours = build_mj_model(EnvConfig(maze=name, walls='local'), maze)
+    if name in ('arena', 'tiny'):  # not in ogbench's registry: use our per-cell model as the reference
+        ref = build_mj_model(EnvConfig(maze=name, walls='cells'), maze)
+    else:
+        ref = _ogbench_env(name).model
+    ring = _ring_table(maze)
+    worst, hits = 0.0, 0
+    for ep in range(6):
+        rng = np.random.default_rng(ep)
+        start = maze.ij_to_xy(maze.free_ij[rng.integers(maze.num_free)]) + rng.uniform(-1.5, 1.5, 2)
+        dr, do = mujoco.MjData(ref), mujoco.MjData(ours)
+        dr.qpos[:] = do.qpos[:] = start
+        for _ in range(200):
+            a = np.clip(rng.normal(0, 1, 2), -1, 1)
+            ij = np.asarray(mazes.xy_to_ij(np.asarray(do.qpos[:2])))
+            do.mocap_pos[:] = ring[ij[0], ij[1]]
+            expected = dr.qpos + 0.2 * a
+            for d, m in ((dr, ref), (do, ours)):
+                d.qpos[:] += 0.2 * a
+                d.qvel[:] = 0
+                mujoco.mj_step(m, d, nstep=5)
+            hits += np.abs(dr.qpos - expected).max() > 1e-6
+            worst = max(worst, np.abs(dr.qpos - do.qpos).max())
+    assert hits > 20, 'the test trajectories must hit walls'
+    assert worst < 1e-9
+
+
+@pytest.mark.parametrize('name', ['medium'])
+def test_mjx_parity_with_ogbench_env(name):
+    """MJX (float32) vs the ogbench env's own step() from the same states with the same
+    actions: max |dxy| < 1e-3 over 200 steps, with wall contacts."""
+    ref = _ogbench_env(name)
+    env = MazeEnv(EnvConfig(maze=name))
+    n, steps = 8, 200
+    rng = np.random.default_rng(0)
+    starts = env.maze.ij_to_xy(env.maze.free_ij[rng.integers(env.maze.num_free, size=n)]) + rng.uniform(-1.5, 1.5, (n, 2))
+    acts = np.clip(rng.normal(0, 1, (n, steps, 2)) + rng.normal(0, 1, (n, 1, 2)), -1, 1)
+
+    @jax.jit
+    def rollout(starts, acts):
+        def one(xy, a):
+            d = env.set_xy(env._init_data(jax.random.PRNGKey(0)), xy)
+            def body(d, u):
+                d = env.physics(d, u)
+                return d, d.qpos
+            return jax.lax.scan(body, d, a)[1]
+        return jax.vmap(one)(starts, acts)
+
+    ours = np.asarray(rollout(jnp.asarray(starts, jnp.float32), jnp.asarray(acts, jnp.float32)))
+    worst, hits = 0.0, 0
+    for k in range(n):
+        ref.reset(seed=k)
+        ref.set_state(starts[k], np.zeros(2))
+        for t in range(steps):
+            before = ref.data.qpos.copy()
+            ob, *_ = ref.step(acts[k, t])
+            hits += np.abs(ob - (before + 0.2 * acts[k, t])).max() > 1e-4
+            worst = max(worst, np.abs(ob - ours[k, t]).max())
+    assert hits > 50, 'the test trajectories must hit walls'
+    assert worst < 1e-3, worst
