@@ -143,18 +143,26 @@ def make_collect_episodes(env: MazeEnv, recipe: Recipe):
 
 
 def collect(recipe: Recipe, env: MazeEnv | None = None, num_episodes: int | None = None, seed: int | None = None,
-            chunk: int | None = None) -> dict[str, np.ndarray]:
-    """Generate `num_episodes` episodes (default: the recipe's) -> OGBench arrays (numpy)."""
+            val_episodes: int = 0):
+    """Generate episodes -> OGBench arrays (numpy). With `val_episodes`, returns
+    (train, val): the validation episodes (seeded with seed + 1) run in the same compiled
+    call, so generating both costs one compilation."""
     env = env or MazeEnv(EnvConfig(body=recipe.body, maze=recipe.maze))
     n = recipe.num_episodes if num_episodes is None else num_episodes
     seed = recipe.seed if seed is None else seed
-    fn = jax.jit(make_collect_episodes(env, recipe))
     keys = jax.random.split(jax.random.PRNGKey(seed), n)
-    chunk = chunk or n
-    parts = [jax.device_get(fn(keys[i:i + chunk])) for i in range(0, n, chunk)]
-    rec = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    if val_episodes:
+        keys = jnp.concatenate([keys, jax.random.split(jax.random.PRNGKey(seed + 1), val_episodes)])
+    rec = jax.device_get(jax.jit(make_collect_episodes(env, recipe))(keys))
+    parts = [_to_arrays({k: v[:n] for k, v in rec.items()})]
+    if val_episodes:
+        parts.append(_to_arrays({k: v[n:] for k, v in rec.items()}))
+    return tuple(parts) if val_episodes else parts[0]
+
+
+def _to_arrays(rec) -> dict[str, np.ndarray]:
     e, tt = rec['observations'].shape[:2]
-    out = {k: v.reshape(e * tt, *v.shape[2:]).astype(np.float32) for k, v in rec.items()}
+    out = {k: np.asarray(v).reshape(e * tt, *v.shape[2:]).astype(np.float32) for k, v in rec.items()}
     terminals = np.zeros((e, tt), dtype=bool)
     terminals[:, -1] = True
     out['terminals'] = terminals.reshape(-1)
@@ -179,17 +187,21 @@ def write_dataset(name: str, out_dir: str = DATASETS_DIR, num_episodes: int | No
     seed = recipe.seed if seed is None else seed
     env = MazeEnv(EnvConfig(body=recipe.body, maze=recipe.maze))
     stem = file_stem(name)
-    card = dict(name=stem, recipe=dataclasses.asdict(recipe), num_episodes=n, seed=seed, files={})
-    for suffix, count, s in (('', n, seed), ('-val', max(1, n // 10), seed + 1)):
-        t0 = time.perf_counter()
-        arrays = collect(recipe, env, count, s)
-        secs = time.perf_counter() - t0
+    card = dict(name=stem, recipe=dataclasses.asdict(recipe), num_episodes=n, seed=seed, val_seed=seed + 1,
+                files={})
+    t0 = time.perf_counter()
+    n_val = max(1, n // 10)
+    train, val = collect(recipe, env, n, seed, val_episodes=n_val)
+    secs = time.perf_counter() - t0
+    card['seconds'] = round(secs, 2)
+    for suffix, count, arrays in (('', n, train), ('-val', n_val, val)):
         path = os.path.join(out_dir, f'{stem}{suffix}.npz')
         data.save_npz(path, arrays)
         card['files'][os.path.basename(path)] = dict(
-            episodes=count, transitions=int(len(arrays['terminals'])), seconds=round(secs, 2),
-            sha256=checksum(arrays), shapes={k: list(v.shape) for k, v in arrays.items()})
-        log(f'wrote {path}: {count} episodes, {len(arrays["terminals"])} transitions in {secs:.1f} s')
+            episodes=count, transitions=int(len(arrays['terminals'])), sha256=checksum(arrays),
+            shapes={k: list(v.shape) for k, v in arrays.items()})
+        log(f'wrote {path}: {count} episodes, {len(arrays["terminals"])} transitions')
+    log(f'generated {n + n_val} episodes in {secs:.1f} s (compilation included)')
     card_path = os.path.join(out_dir, f'{stem}.card.json')
     tmp = card_path + '.tmp'
     with open(tmp, 'w') as f:

@@ -53,6 +53,10 @@ class TrainConfig:
     """Add the obstacle term (points inside wall cells; 2-d point maze only)."""
     discount: Optional[float] = None
     """Override the preset discount (0.99; 0.995 on giant and humanoid mazes)."""
+    value_goal_probs: Optional[tuple[float, float, float]] = None
+    """Value-goal mix (current state, same-trajectory future, random state); preset 0.2 0.5 0.3."""
+    actor_goal_probs: Optional[tuple[float, float, float]] = None
+    """Actor-goal mix (current, trajectory, random); preset 0 1 0, stitch 0 0.5 0.5, explore 0 0 1."""
     dtype: Literal['float32', 'bfloat16'] = 'float32'
     """Matmul compute dtype of the networks (parameters stay float32)."""
     progress: bool = True
@@ -90,6 +94,7 @@ def check(cfg: TrainConfig) -> TrainConfig:
                          f'({chunk_steps(cfg)})')
     if cfg.discount is not None and not 0 < cfg.discount < 1:
         raise ValueError(f'discount must be in (0, 1), got {cfg.discount}')
+    presets(cfg)  # builds and checks the agent and sampler configs
     return cfg
 
 
@@ -122,6 +127,11 @@ def presets(cfg: TrainConfig):
         samp.update(actor_p_trajgoal=0.5, actor_p_randomgoal=0.5)
     elif kind == 'explore':
         samp.update(actor_p_trajgoal=0.0, actor_p_randomgoal=1.0)
+    for who, probs in (('value', cfg.value_goal_probs), ('actor', cfg.actor_goal_probs)):
+        if probs is not None:
+            if len(probs) != 3:
+                raise ValueError(f'{who}_goal_probs takes 3 numbers (current, trajectory, random), got {probs}')
+            samp.update({f'{who}_p_curgoal': probs[0], f'{who}_p_trajgoal': probs[1], f'{who}_p_randomgoal': probs[2]})
     return acfg, SamplerConfig(**samp).check()
 
 
@@ -139,6 +149,7 @@ def from_json(text: str) -> TrainConfig:
     d = json.loads(text)
     d = d.get('train', d)
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
-    if d.get('hidden_dims') is not None:
-        d['hidden_dims'] = tuple(d['hidden_dims'])
+    for k in ('hidden_dims', 'value_goal_probs', 'actor_goal_probs'):
+        if d.get(k) is not None:
+            d[k] = tuple(d[k])
     return TrainConfig(**{k: v for k, v in d.items() if k in fields})

@@ -12,7 +12,7 @@ import numpy as np
 from mjx_gcrl import config, data
 from mjx_gcrl.checkpoint import Checkpoints
 from mjx_gcrl.runner import atomic_write, ensure_dataset, summarize
-from mjx_gcrl.trainer import Trainer, eval_keys, seed_keys
+from mjx_gcrl.trainer import eval_keys, seed_keys, trainer_for
 
 
 def restore_run(run_dir: str, eval_episodes: int | None = None, step: int | None = None):
@@ -24,7 +24,7 @@ def restore_run(run_dir: str, eval_episodes: int | None = None, step: int | None
     if eval_episodes is not None:
         cfg = dataclasses.replace(cfg, eval_episodes=eval_episodes)
     ds = data.load_dataset(ensure_dataset(cfg))
-    tr = Trainer(cfg, obs_dim=int(ds.observations.shape[-1]), act_dim=int(ds.actions.shape[-1]))
+    tr = trainer_for(cfg, int(ds.observations.shape[-1]), int(ds.actions.shape[-1]))
     template = tr.init(seed_keys(cfg), tr.geometry(ds))
     ckpt = Checkpoints(os.path.join(run_dir, 'checkpoints'))
     states, step = ckpt.restore(template, step)

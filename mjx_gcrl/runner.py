@@ -19,7 +19,7 @@ import numpy as np
 from mjx_gcrl import collect, config, data
 from mjx_gcrl.checkpoint import Checkpoints
 from mjx_gcrl.config import TrainConfig
-from mjx_gcrl.trainer import Trainer, eval_keys, seed_keys
+from mjx_gcrl.trainer import eval_keys, seed_keys, trainer_for
 
 
 class TrainingError(RuntimeError):
@@ -95,7 +95,7 @@ def train_run(cfg: TrainConfig, log=print) -> dict:
     cfg = dataclasses.replace(cfg, run_dir=run_dir)
 
     ds = data.load_dataset(ensure_dataset(cfg, log))
-    tr = Trainer(cfg, obs_dim=int(ds.observations.shape[-1]), act_dim=int(ds.actions.shape[-1]))
+    tr = trainer_for(cfg, int(ds.observations.shape[-1]), int(ds.actions.shape[-1]))
     if not resuming:
         atomic_write(os.path.join(run_dir, 'config.json'), json.dumps(dict(
             train=json.loads(config.to_json(cfg)), agent=json.loads(config.to_json(tr.agent_cfg)),

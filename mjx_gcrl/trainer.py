@@ -10,14 +10,11 @@ Two ways to run the same pieces:
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
-import time
+import functools
 from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from mjx_gcrl import agents, collect, config, data, eikonal, evaluate
@@ -32,6 +29,19 @@ class TrainState:
     agent: Any
     key: jax.Array
     step: jax.Array
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_trainer(cfg: TrainConfig, obs_dim, act_dim):
+    return Trainer(cfg, obs_dim, act_dim)
+
+
+def trainer_for(cfg: TrainConfig, obs_dim: int | None = None, act_dim: int | None = None) -> 'Trainer':
+    """A Trainer for cfg, shared between calls in one process (so a resumed or re-evaluated
+    run reuses the traced and compiled functions). Fields that do not change the compiled
+    programs (run_dir, resume, progress) are not part of the key."""
+    key = dataclasses.replace(cfg, run_dir=None, resume=None, progress=False)
+    return _cached_trainer(key, obs_dim, act_dim)
 
 
 def seed_keys(cfg: TrainConfig):

@@ -12,3 +12,15 @@ _cache = os.environ.get('MJX_GCRL_TEST_CACHE') or os.path.join(tempfile.gettempd
 jax.config.update('jax_compilation_cache_dir', _cache)
 jax.config.update('jax_persistent_cache_min_compile_time_secs', 1.0)
 jax.config.update('jax_persistent_cache_min_entry_size_bytes', 0)
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope='session')
+def tiny_dataset_dir(tmp_path_factory):
+    """pointmaze-tiny-navigate, 40 episodes x 201 steps, generated once per session."""
+    from mjx_gcrl import collect
+
+    d = tmp_path_factory.mktemp('datasets')
+    collect.write_dataset('pointmaze-tiny-navigate', str(d), num_episodes=40, log=lambda *_: None)
+    return str(d)

@@ -1,0 +1,18 @@
+#!/usr/bin/env bash
+# Every GPU benchmark of bench/, sized to fit one 10-minute device command; tables go to $OUT.
+# On the device machine (after the wheel install line of ../shared/device/wheelhouse.sh):
+#   bash bench/run_all.sh            # collect, train, eval: ~6 min on an H100
+#   bash bench/run_all.sh protocol   # the full protocol, as many updates as PROTOCOL_STEPS says
+set -u
+export XLA_PYTHON_CLIENT_PREALLOCATE=false
+OUT=${OUT:-bench/out}; mkdir -p "$OUT"; export OUT
+run() { local t=$1; shift; echo "+ $*"; timeout "$t" python3 "$@" 2>&1 | grep -v -i 'warp' | tee -a "$OUT/bench.log" | tail -12; }
+if [ "${1:-}" = protocol ]; then
+  run 580 bench/protocol.py --seeds "${PROTOCOL_SEEDS:-4}" --train-steps "${PROTOCOL_STEPS:-100000}" \
+      --eval-interval "${PROTOCOL_EVAL:-50000}" --log-interval 10000
+  exit
+fi
+nvidia-smi --query-gpu=name --format=csv,noheader
+run 120 bench/bench_collect.py --walls local cells --steps 101 --ogbench-steps 5000
+run 240 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 200 --configs float32:1 float32:8 bfloat16:8
+run 150 bench/bench_eval.py --seeds 1 8
