@@ -54,7 +54,11 @@ def _ogbench_eval(cfg, tr, states):
     except ImportError as e:
         raise ValueError('--ogbench needs the parity extra: pip install -e ".[parity]"') from e
     body, maze, _ = config.parse_env_name(cfg.env)
-    env = gymnasium.make(f'{body}maze-{maze}-v0', max_episode_steps=tr.env.cfg.episode_length)
+    name = f'{body}maze-{maze}-v0'
+    if name not in gymnasium.registry:
+        raise ValueError(f'--ogbench: the ogbench package has no env {name} (the {maze!r} layout is ours only); '
+                         'evaluate it in MJX instead')
+    env = gymnasium.make(name, max_episode_steps=tr.env.cfg.episode_length)
     agent = jax.tree.map(lambda x: x[0], states.agent)
     act = jax.jit(lambda o, g: agent.sample_actions(o, g, jax.random.PRNGKey(0), temperature=0.0))
     per_task = np.zeros((1, tr.env.num_tasks))

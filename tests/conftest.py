@@ -18,9 +18,17 @@ import pytest  # noqa: E402
 
 @pytest.fixture(scope='session')
 def tiny_dataset_dir(tmp_path_factory):
-    """pointmaze-tiny-navigate, 40 episodes x 201 steps, generated once per session."""
+    """pointmaze-tiny-navigate, 40 episodes x 201 steps, generated once per test session
+    (shared by pytest-xdist workers through a lock in their common temp root)."""
+    import fcntl
+
     from mjx_gcrl import collect
 
-    d = tmp_path_factory.mktemp('datasets')
-    collect.write_dataset('pointmaze-tiny-navigate', str(d), num_episodes=40, log=lambda *_: None)
+    root = tmp_path_factory.getbasetemp().parent
+    d = root / 'tiny_datasets'
+    with open(root / 'tiny_datasets.lock', 'w') as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (d / 'pointmaze-tiny-navigate-v0.card.json').exists():
+            d.mkdir(exist_ok=True)
+            collect.write_dataset('pointmaze-tiny-navigate', str(d), num_episodes=40, log=lambda *_: None)
     return str(d)

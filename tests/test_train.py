@@ -78,6 +78,9 @@ def test_resume_gives_the_same_numbers(small_cfg, tmp_path, monkeypatch):
     again = evaluate_run(cut)
     assert again['step'] == 40 and again['backend'] == 'mjx' and len(again['per_seed']) == 2
     assert os.path.isfile(os.path.join(cut, 'eval-mjx-40.json'))
+    pytest.importorskip('ogbench')
+    with pytest.raises(ValueError, match='no env pointmaze-tiny-v0'):
+        evaluate_run(cut, ogbench=True)
     # a finished run directory is not silently overwritten
     with pytest.raises(FileExistsError, match='--resume'):
         runner.train_run(dataclasses.replace(small_cfg, run_dir=cut), log=lambda *_: None)
@@ -114,3 +117,15 @@ def test_nan_during_training_stops_with_a_clear_error(small_cfg, tiny_dataset_di
     with pytest.raises(runner.TrainingError, match='non-finite'):
         runner.train_run(dataclasses.replace(small_cfg, seeds=1, run_dir=str(tmp_path / 'nan')), log=lambda *_: None)
     assert not os.path.exists(tmp_path / 'nan' / 'results.json')
+
+
+def test_policy_runs_in_ogbench_own_env():
+    """eval.py --ogbench: our policy drives the ogbench package's CPU env (one short episode per task)."""
+    pytest.importorskip('ogbench')
+    from mjx_gcrl.evaluate_run import _ogbench_eval
+    cfg = TrainConfig(env='pointmaze-medium-navigate', agent='hiql', hidden_dims=(16,), eval_episodes=1,
+                      eval_episode_length=20, progress=False)
+    tr = Trainer(cfg)
+    states = tr.init(seed_keys(cfg), None)
+    ev = _ogbench_eval(cfg, tr, states)
+    assert ev['per_task'].shape == (1, 5) and ((ev['per_task'] == 0) | (ev['per_task'] == 1)).all()
