@@ -95,9 +95,10 @@ def _add_walls_local(spec):
 
 
 def _wall_geom(g):
-    # Walls collide with the agent (bit 2) but never with the floor (bit 1): with mocap
-    # walls, wall-floor pairs would otherwise cost contacts for nothing.
-    g.contype, g.conaffinity = 2, 2
+    # Walls only receive contacts (contype 0, conaffinity bit 2), from the agent (contype 3).
+    # Mocap walls are separate bodies, so with contype 2 they would also collide with each
+    # other and with the floor: 28 box-box pairs whose contacts move nothing (11x slower).
+    g.contype, g.conaffinity = 0, 2
     g.friction = [1.0, 0.5, 0.5]
     g.condim = 3
 

@@ -109,6 +109,29 @@ def test_model_matches_ogbench_on_every_layout_c_engine(name):
     assert worst < 1e-9
 
 
+@pytest.mark.parametrize('walls', ['local', 'merged', 'cells'])
+def test_only_agent_pairs_are_collision_candidates(walls):
+    """Every geom pair that MJX would run a collision function for involves the agent:
+    walls never pair with each other or the floor (mocap walls are separate bodies, so
+    the contype/conaffinity bits must exclude that), which keeps 'local' at 8 + 1 pairs."""
+    maze = mazes.load_maze('medium')
+    m = build_mj_model(EnvConfig(maze='medium', walls=walls), maze)
+    body = m.geom('pointbody').id
+    pairs = [(i, j) for i in range(m.ngeom) for j in range(i + 1, m.ngeom)
+             if m.geom_bodyid[i] != m.geom_bodyid[j]
+             and (m.geom_contype[i] & m.geom_conaffinity[j] or m.geom_contype[j] & m.geom_conaffinity[i])]
+    assert all(body in p for p in pairs)
+    assert len(pairs) == m.ngeom - 1  # the sphere with the floor and every wall box
+    if walls == 'local':
+        assert len(pairs) == 9
+    d = mujoco.MjData(m)
+    d.qpos[:] = maze.ij_to_xy((1, 1)) + [-1.5, -1.5]  # in a corner: touches two walls
+    if walls == 'local':
+        d.mocap_pos[:] = _ring_table(maze)[1, 1]
+    mujoco.mj_forward(m, d)
+    assert d.ncon == 3  # floor + 2 walls
+
+
 @pytest.mark.parametrize('name', ['medium'])
 def test_mjx_parity_with_ogbench_env(name):
     """MJX (float32) vs the ogbench env's own step() from the same states with the same
