@@ -24,6 +24,9 @@ class EvalConfig:
     """Checkpoint step (default: the latest)."""
     ogbench: bool = False
     """Evaluate seed 0's policy in the `ogbench` package's own CPU env instead of MJX."""
+    value_maps: bool = False
+    """Also draw seed 0's value function V(s, g) over the maze for each task's goal (point mazes;
+    needs matplotlib: pip install -e ".[plots]") into the run directory."""
 
 
 def main(argv=None):
@@ -31,7 +34,7 @@ def main(argv=None):
     from mjx_gcrl.evaluate_run import evaluate_run
 
     try:
-        res = evaluate_run(cfg.run_dir, cfg.eval_episodes, cfg.step, cfg.ogbench)
+        res = evaluate_run(cfg.run_dir, cfg.eval_episodes, cfg.step, cfg.ogbench, cfg.value_maps)
     except (ValueError, FileNotFoundError) as e:
         sys.exit(f'error: {e}')
     for t, v in res['tasks'].items():

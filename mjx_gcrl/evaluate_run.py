@@ -33,8 +33,16 @@ def restore_run(run_dir: str, eval_episodes: int | None = None, step: int | None
 
 
 def evaluate_run(run_dir: str, eval_episodes: int | None = None, step: int | None = None,
-                 ogbench: bool = False) -> dict:
+                 ogbench: bool = False, value_maps: bool = False) -> dict:
     cfg, tr, states, step = restore_run(run_dir, eval_episodes, step)
+    if value_maps:
+        from mjx_gcrl import plots
+        if tr.obs_dim != 2:
+            raise ValueError('--value-maps draws V over xy, so it needs a point maze (2-d observations)')
+        agent = jax.tree.map(lambda x: x[0], states.agent)
+        for t, goal in enumerate(np.asarray(tr.env.task_goal), 1):
+            plots.save_value_map(os.path.join(run_dir, f'value-task{t}-{step}.png'), agent, tr.env.maze, goal,
+                                 title=f'{cfg.env} {cfg.agent} task{t}, step {step}')
     if ogbench:
         ev = _ogbench_eval(cfg, tr, states)
         cfg = dataclasses.replace(cfg, seeds=1)

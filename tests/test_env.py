@@ -164,4 +164,4 @@ def test_mjx_parity_with_ogbench_env(name):
             hits += np.abs(ob - (before + 0.2 * acts[k, t])).max() > 1e-4
             worst = max(worst, np.abs(ob - ours[k, t]).max())
     assert hits > 50, 'the test trajectories must hit walls'
-    assert worst < 1e-3, worst
+    assert worst < 2e-4, worst  # measured 3.7e-5 (medium), 5.0e-5 (giant); the issue asks < 1e-3

@@ -31,6 +31,14 @@ def test_tiny_maze_learns_in_one_program():
     assert (success[-1] >= 0.8).all(), success
     assert np.isfinite(np.asarray(metrics['value/loss'])).all()
     assert int(states.step[0]) == 3000
+    # The learned value is distance-like: higher next to the goal than across the maze.
+    from mjx_gcrl import plots
+    agent0 = jax.tree.map(lambda x: x[0], states.agent)
+    goal = tr.env.maze.ij_to_xy((1, 1))
+    v = plots.value_map(agent0, tr.env.maze, goal, per_cell=4)
+    assert np.isnan(v[0]).all() and np.isfinite(v[4:16, 4:16][~np.isnan(v[4:16, 4:16])]).all()
+    near, far = v[4:8, 4:8].mean(), v[12:16, 12:16].mean()  # cell (1,1) vs cell (3,3), 4 BFS steps away
+    assert near > far + 1.0, (near, far)
 
 
 @pytest.fixture(scope='module')
