@@ -11,13 +11,13 @@ import jax
 import numpy as np
 
 from bench.common import table, timed
-from mjx_gcrl import collect, mazes
+from mjx_gcrl import collect
 from mjx_gcrl.env import EnvConfig, MazeEnv
 
 
 def ogbench_steps_per_s(maze, steps):
     import gymnasium
-    import ogbench  # noqa: F401
+    import ogbench  # noqa: F401  (registers the envs)
     env = gymnasium.make(f'pointmaze-{maze}-v0', terminate_at_goal=False, max_episode_steps=10**9).unwrapped
     env.reset(seed=0)
     rng = np.random.default_rng(0)

@@ -12,7 +12,6 @@ import os
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from bench.common import table
@@ -54,8 +53,6 @@ def main():
     p = argparse.ArgumentParser()
     p.add_argument('--env', default='pointmaze-medium-navigate')
     p.add_argument('--agents', nargs='+', default=['pi-hiql', 'hiql'])
-    p.add_argument('--seeds', nargs='+', type=int, default=[1, 8])
-    p.add_argument('--dtypes', nargs='+', default=['float32', 'bfloat16'])
     p.add_argument('--chunk', type=int, default=1000)
     p.add_argument('--host-updates', type=int, default=300)
     p.add_argument('--dataset-dir', default='datasets')

@@ -5,7 +5,6 @@ Writes protocol.md / protocol.json (and per-agent results) to $OUT when set.
 """
 
 import argparse
-import dataclasses
 import json
 import os
 import time

@@ -9,7 +9,6 @@ import pytest
 
 from mjx_gcrl.agents import AGENTS, GCIVLAgent, HIQLAgent, agent_config, make_agent
 from mjx_gcrl.agents import hiql
-from mjx_gcrl.eikonal import EikonalConfig
 from mjx_gcrl.networks import Gaussian
 
 OBS, ACT, B = 4, 2, 16
