@@ -1,7 +1,7 @@
 """The maze environment in MJX: static structure on the object, pure reset/step over State.
 
 The model is built with `mujoco.MjSpec` from the layout (no XML files). Walls come in
-three forms, selected by `EnvConfig.walls`:
+four forms, selected by `EnvConfig.walls`:
 
 - "cells": one box per wall cell, as OGBench's XML has it (the reference geometry);
 - "merged": wall cells merged into few rectangles (same solid, fewer collision pairs);
@@ -10,6 +10,13 @@ three forms, selected by `EnvConfig.walls`:
   away). Within one env step the point moves at most 0.2*sqrt(2), so only the 8
   neighbour cells of the cell it starts in can be touched: the contact set is the
   same as with "cells", at a constant 8 collision pairs whatever the maze size.
+- "near": 3 mocap boxes on the neighbours next to the quadrant of the cell the agent
+  is in (the side neighbour in x, in y, and the diagonal between them). Exact while the
+  agent's reach (its extent around qpos[:2] plus how far it moves in one env step) stays
+  below half a cell (2): the point's is 0.7 + 0.28; the ant's see mjx_gcrl/ant.py.
+
+The point body lives here; the ant (mjx_gcrl/ant.py) reuses the floor, walls, State and
+reset/step of `MazeEnv` and replaces the model, observation and physics step.
 """
 
 from __future__ import annotations
@@ -27,7 +34,8 @@ from mujoco import mjx
 from mjx_gcrl import mazes
 from mjx_gcrl.mazes import MAZE_HEIGHT, MAZE_UNIT, Maze
 
-BODIES = ('point',)
+BODIES = ('point', 'ant')
+WALLS = ('cells', 'merged', 'local', 'near')
 _PARK = np.array([0.0, 0.0, -50.0])  # where a "local" wall box waits when its cell is free
 
 
@@ -35,18 +43,23 @@ _PARK = np.array([0.0, 0.0, -50.0])  # where a "local" wall box waits when its c
 class EnvConfig:
     """Which environment to build."""
 
-    body: Literal['point'] = 'point'
-    """Agent body. 'point' is OGBench's point mass (ant and humanoid are added by later work)."""
+    body: Literal['point', 'ant'] = 'point'
+    """Agent body: OGBench's point mass or its ant (mjx_gcrl/ant.py); use `make_env(cfg)`."""
     maze: str = 'medium'
     """Layout name: a file envs/<maze>.txt."""
-    walls: Literal['cells', 'merged', 'local'] = 'local'
-    """Wall geometry in the MJX model (see the module docstring); all three are the same solid."""
+    walls: Literal['cells', 'merged', 'local', 'near'] = 'local'
+    """Wall geometry in the MJX model (see the module docstring); all are the same solid."""
     episode_length: int = 1000
     """Evaluation episode length in env steps (OGBench: 1000 for point and ant mazes)."""
     integrator: Literal['rk4', 'euler'] = 'rk4'
     """Physics integrator. OGBench uses RK4; Euler is faster but does not match it."""
     unroll_substeps: bool = False
     """Unroll the 5 physics substeps in the graph (longer compile, maybe faster on GPU)."""
+    solver_iterations: int | None = None
+    """Constraint solver iterations in MJX (None: the body's default; OGBench's XML has 100)."""
+    ls_iterations: int | None = None
+    """Line-search iterations per solver iteration in MJX (None: the body's default; OGBench 50).
+    Under vmap every one of them runs, so this multiplies the solver's cost."""
 
 
 @struct.dataclass
@@ -67,57 +80,77 @@ def env_name(body: str, maze: str) -> str:
     return f'{body}maze-{maze}'
 
 
-def _add_walls_cells(spec, maze: Maze):
-    h = MAZE_UNIT / 2
-    for i, j in maze.wall_cells_ij():
-        x, y = maze.ij_to_xy((i, j))
-        g = spec.worldbody.add_geom(name=f'block_{i}_{j}', type=mujoco.mjtGeom.mjGEOM_BOX,
-                                    pos=[x, y, MAZE_HEIGHT / 2 * MAZE_UNIT],
-                                    size=[h, h, MAZE_HEIGHT / 2 * MAZE_UNIT])
-        _wall_geom(g)
+def add_floor(spec, maze: Maze | None, **contact):
+    """OGBench's floor: a plane centred on the maze (or at the origin when there is none)."""
+    if maze is None:
+        pos, size = [0, 0, 0], [100, 100, 0.2]
+    else:
+        h, w = maze.shape
+        pos, size = [2 * (w - 3), 2 * (h - 3), 0], [2 * w, 2 * h, 0.2]
+    floor = spec.worldbody.add_geom(name='floor', type=mujoco.mjtGeom.mjGEOM_PLANE, pos=pos, size=size)
+    floor.contype, floor.conaffinity, floor.condim = 1, 1, 3
+    _set_contact(floor, contact)
+    return floor
 
 
-def _add_walls_merged(spec, maze: Maze):
-    for k, (x0, y0, x1, y1) in enumerate(maze.walls):
-        g = spec.worldbody.add_geom(name=f'wall_{k}', type=mujoco.mjtGeom.mjGEOM_BOX,
-                                    pos=[(x0 + x1) / 2, (y0 + y1) / 2, MAZE_HEIGHT / 2 * MAZE_UNIT],
-                                    size=[(x1 - x0) / 2, (y1 - y0) / 2, MAZE_HEIGHT / 2 * MAZE_UNIT])
-        _wall_geom(g)
+def add_walls(spec, maze: Maze, walls: str, **contact):
+    """Add the maze's walls in the given form (see the module docstring). `contact` sets
+    geom contact fields (friction, margin, solref, solimp) to the body's, as OGBench's
+    walls inherit the body XML's geom defaults."""
+    if walls not in WALLS:
+        raise ValueError(f'unknown walls {walls!r}; available: {", ".join(WALLS)}')
+    h, z = MAZE_UNIT / 2, MAZE_HEIGHT / 2 * MAZE_UNIT
+    if walls == 'cells':
+        for i, j in maze.wall_cells_ij():
+            x, y = maze.ij_to_xy((i, j))
+            _wall_geom(spec.worldbody.add_geom(name=f'block_{i}_{j}', type=mujoco.mjtGeom.mjGEOM_BOX,
+                                               pos=[x, y, z], size=[h, h, z]), contact)
+    elif walls == 'merged':
+        for k, (x0, y0, x1, y1) in enumerate(maze.walls):
+            _wall_geom(spec.worldbody.add_geom(name=f'wall_{k}', type=mujoco.mjtGeom.mjGEOM_BOX,
+                                               pos=[(x0 + x1) / 2, (y0 + y1) / 2, z],
+                                               size=[(x1 - x0) / 2, (y1 - y0) / 2, z]), contact)
+    else:
+        for k in range(NUM_MOCAP_WALLS[walls]):
+            b = spec.worldbody.add_body(name=f'local_wall_{k}', mocap=True, pos=_park(k))
+            _wall_geom(b.add_geom(name=f'local_wall_geom_{k}', type=mujoco.mjtGeom.mjGEOM_BOX,
+                                  size=[h, h, z]), contact)
 
 
-def _add_walls_local(spec):
-    h = MAZE_UNIT / 2
-    for k in range(8):
-        b = spec.worldbody.add_body(name=f'local_wall_{k}', mocap=True, pos=_PARK + [10.0 * k, 0, 0])
-        g = b.add_geom(name=f'local_wall_geom_{k}', type=mujoco.mjtGeom.mjGEOM_BOX,
-                       size=[h, h, MAZE_HEIGHT / 2 * MAZE_UNIT])
-        _wall_geom(g)
+NUM_MOCAP_WALLS = {'local': 8, 'near': 3}
 
 
-def _wall_geom(g):
+def _park(k):
+    return _PARK + [10.0 * k, 0, 0]
+
+
+def _wall_geom(g, contact):
     # Walls only receive contacts (contype 0, conaffinity bit 2), from the agent (contype 3).
     # Mocap walls are separate bodies, so with contype 2 they would also collide with each
     # other and with the floor: 28 box-box pairs whose contacts move nothing (11x slower).
     g.contype, g.conaffinity = 0, 2
     g.friction = [1.0, 0.5, 0.5]
     g.condim = 3
+    _set_contact(g, contact)
+
+
+def _set_contact(g, contact):
+    for k, v in contact.items():
+        setattr(g, k, v)
 
 
 def build_mj_model(cfg: EnvConfig, maze: Maze) -> mujoco.MjModel:
-    if cfg.body not in BODIES:
-        raise ValueError(f'unknown body {cfg.body!r}; available: {", ".join(BODIES)}')
+    """The point maze model (the ant's is mjx_gcrl.ant.build_ant_spec)."""
+    if cfg.body != 'point':
+        raise ValueError(f'build_mj_model builds the point maze, not {cfg.body!r}; use make_env(cfg)')
     spec = mujoco.MjSpec()
     spec.compiler.inertiafromgeom = True
     spec.option.timestep = 0.02
     spec.option.integrator = (mujoco.mjtIntegrator.mjINT_RK4 if cfg.integrator == 'rk4'
                               else mujoco.mjtIntegrator.mjINT_EULER)
-    h, w = maze.shape
-    floor = spec.worldbody.add_geom(name='floor', type=mujoco.mjtGeom.mjGEOM_PLANE,
-                                    pos=[2 * (w - 3), 2 * (h - 3), 0], size=[2 * w, 2 * h, 0.2])
-    floor.contype, floor.conaffinity, floor.condim = 1, 1, 3
+    add_floor(spec, maze)
     _build_point(spec)
-    {'cells': lambda: _add_walls_cells(spec, maze), 'merged': lambda: _add_walls_merged(spec, maze),
-     'local': lambda: _add_walls_local(spec)}[cfg.walls]()
+    add_walls(spec, maze, cfg.walls)
     return spec.compile()
 
 
@@ -135,7 +168,10 @@ def _build_point(spec):
 
 
 class MazeEnv:
-    """A point maze in MJX. Holds only static structure; `reset` and `step` are pure."""
+    """A point maze in MJX. Holds only static structure; `reset` and `step` are pure.
+
+    Subclasses (the ant) replace `build_model`, `get_obs` and `physics`; walls, reset,
+    teleport and success are shared."""
 
     frame_skip = 5
     act_dim = 2
@@ -145,18 +181,25 @@ class MazeEnv:
     def __init__(self, cfg: EnvConfig = EnvConfig(), maze: Maze | None = None):
         self.cfg = cfg
         self.maze = maze if maze is not None else mazes.load_maze(cfg.maze)
-        self.mj_model = build_mj_model(cfg, self.maze)
+        self.mj_model = self.build_model()
+        if cfg.solver_iterations is not None:
+            self.mj_model.opt.iterations = cfg.solver_iterations
+        if cfg.ls_iterations is not None:
+            self.mj_model.opt.ls_iterations = cfg.ls_iterations
         self.model = mjx.put_model(self.mj_model)
         self.tables = mazes.tables(self.maze)
-        self.obs_dim = self.mj_model.nq
+        self.obs_dim = int(jax.eval_shape(self.get_obs, mjx.make_data(self.model)).shape[0])
         self.task_init = jnp.asarray(self.maze.ij_to_xy(self.maze.tasks[:, 0]), jnp.float32)
         self.task_goal = jnp.asarray(self.maze.ij_to_xy(self.maze.tasks[:, 1]), jnp.float32)
         self.num_tasks = len(self.maze.tasks)
         m = self.maze
         self._tele_in = jnp.asarray(m.ij_to_xy(m.teleport_in), jnp.float32).reshape(-1, 2)
         self._tele_out = jnp.asarray(m.ij_to_xy(m.teleport_out), jnp.float32).reshape(-1, 2)
-        if cfg.walls == 'local':
-            self._ring = jnp.asarray(_ring_table(m), jnp.float32)  # [H, W, 8, 3]
+        if cfg.walls in NUM_MOCAP_WALLS:
+            self._wall_table = jnp.asarray(mocap_wall_table(m, cfg.walls), jnp.float32)
+
+    def build_model(self) -> mujoco.MjModel:
+        return build_mj_model(self.cfg, self.maze)
 
     @property
     def name(self):
@@ -172,6 +215,7 @@ class MazeEnv:
         return xy + jax.random.uniform(key, xy.shape, minval=-1.0, maxval=1.0) * (MAZE_UNIT / 4)
 
     def _init_data(self, key):
+        """OGBench's reset_model: qpos0 + U(-0.1, 0.1), qvel = 0.1 N(0, 1)."""
         k1, k2 = jax.random.split(key)
         d = mjx.make_data(self.model)
         qpos = jnp.asarray(self.mj_model.qpos0) + jax.random.uniform(k1, (self.mj_model.nq,), minval=-0.1, maxval=0.1)
@@ -179,23 +223,24 @@ class MazeEnv:
         return d.replace(qpos=qpos, qvel=qvel)
 
     def _place_walls(self, data):
-        if self.cfg.walls != 'local':
+        """Move the mocap wall boxes to the agent's cell (from qpos[:2] when the step starts)."""
+        if self.cfg.walls not in NUM_MOCAP_WALLS:
             return data
-        ij = mazes.xy_to_ij(data.qpos[:2])
-        h, w = self.maze.shape
-        pos = self._ring[jnp.clip(ij[0], 0, h - 1), jnp.clip(ij[1], 0, w - 1)]
-        return data.replace(mocap_pos=pos)
+        return data.replace(mocap_pos=mocap_wall_pos(self._wall_table, data.qpos[:2]))
+
+    def _substeps(self, data):
+        if self.cfg.unroll_substeps:
+            for _ in range(self.frame_skip):
+                data = mjx.step(self.model, data)
+            return data
+        return jax.lax.fori_loop(0, self.frame_skip, lambda _, d: mjx.step(self.model, d), data)
 
     def physics(self, data, action):
         """OGBench's point step rule: qpos += 0.2 a, qvel = 0, then frame_skip physics steps."""
         # Local walls are placed from the cell the step starts in (see the module docstring).
         data = self._place_walls(data)
         data = data.replace(qpos=data.qpos + 0.2 * jnp.clip(action, -1.0, 1.0), qvel=jnp.zeros_like(data.qvel))
-        if self.cfg.unroll_substeps:
-            for _ in range(self.frame_skip):
-                data = mjx.step(self.model, data)
-            return data
-        return jax.lax.fori_loop(0, self.frame_skip, lambda _, d: mjx.step(self.model, d), data)
+        return self._substeps(data)
 
     def set_xy(self, data, xy):
         return data.replace(qpos=data.qpos.at[:2].set(xy))
@@ -239,6 +284,16 @@ class MazeEnv:
                              done=state.done | success)
 
 
+def make_env(cfg: EnvConfig = EnvConfig(), maze: Maze | None = None) -> MazeEnv:
+    """The env for `cfg.body`."""
+    if cfg.body == 'point':
+        return MazeEnv(cfg, maze)
+    if cfg.body == 'ant':
+        from mjx_gcrl.ant import AntMazeEnv  # ant.py builds on this module
+        return AntMazeEnv(cfg, maze)
+    raise ValueError(f'unknown body {cfg.body!r}; available: {", ".join(BODIES)}')
+
+
 def _ring_table(maze: Maze) -> np.ndarray:
     """For each cell, the mocap positions of the 8 local wall boxes."""
     h, w = maze.shape
@@ -253,5 +308,43 @@ def _ring_table(maze: Maze) -> np.ndarray:
                     x, y = maze.ij_to_xy((ni, nj))
                     out[i, j, k] = [x, y, z]
                 else:
-                    out[i, j, k] = _PARK + [10.0 * k, 0, 0]
+                    out[i, j, k] = _park(k)
     return out
+
+
+def _near_table(maze: Maze) -> np.ndarray:
+    """For each cell and quadrant (qy, qx) (1 = the upper half in y / x), the mocap
+    positions of the 3 "near" wall boxes: x side, y side, the diagonal between them."""
+    h, w = maze.shape
+    z = MAZE_HEIGHT / 2 * MAZE_UNIT
+    out = np.zeros((h, w, 2, 2, 3, 3))
+    for i in range(h):
+        for j in range(w):
+            for qy in (0, 1):
+                for qx in (0, 1):
+                    di, dj = 2 * qy - 1, 2 * qx - 1
+                    for k, (ni, nj) in enumerate(((i, j + dj), (i + di, j), (i + di, j + dj))):
+                        if 0 <= ni < h and 0 <= nj < w and maze.grid[ni, nj]:
+                            out[i, j, qy, qx, k] = [*maze.ij_to_xy((ni, nj)), z]
+                        else:
+                            out[i, j, qy, qx, k] = _park(k)
+    return out
+
+
+def mocap_wall_table(maze: Maze, walls: str) -> np.ndarray:
+    """Mocap box positions per cell: [H, W, 8, 3] for 'local', [H, W, 2, 2, 3, 3] for 'near'."""
+    return {'local': _ring_table, 'near': _near_table}[walls](maze)
+
+
+def mocap_wall_pos(table, xy):
+    """The mocap positions for an agent at xy (one xy; jax, or numpy when table is numpy)."""
+    xp = jnp if isinstance(table, jax.Array) else np
+    h, w = table.shape[:2]
+    # OGBench's xy -> cell rule (mazes.xy_to_ij), written for either array library.
+    ij = xp.floor((xy[::-1] + mazes.OFFSET + 0.5 * MAZE_UNIT) / MAZE_UNIT).astype(xp.int32)
+    i, j = xp.clip(ij[0], 0, h - 1), xp.clip(ij[1], 0, w - 1)
+    if table.ndim == 4:
+        return table[i, j]
+    centre = ij[::-1] * MAZE_UNIT - mazes.OFFSET
+    q = (xy >= centre).astype(xp.int32)
+    return table[i, j, q[1], q[0]]

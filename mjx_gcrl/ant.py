@@ -1,0 +1,137 @@
+"""OGBench's ant maze in MJX: the ant built with `mujoco.MjSpec`, and `AntMazeEnv`.
+
+The body is the classic 4-legged ant of OGBench's locomaze (docs FACTS.md section 2),
+written here field by field; tests/test_ant.py checks the compiled model and its
+trajectories against the `ogbench` package's env.
+
+Walls (`EnvConfig.walls`, see mjx_gcrl/env.py) are the point maze's forms. Every point
+of the ant lies within ANT_REACH = 1.21 of the torso centre whatever its joint angles
+(hip capsule 0.28 + leg 0.28 + ankle 0.57 + radius 0.08), 1.23 with the contact margin.
+- "local" (8 boxes on the neighbours of the torso's cell, default) is exact while the
+  torso moves less than 4 - 1.23 = 2.77 in one env step (0.1 s), i.e. below 27 m/s;
+- "near" (3 boxes: the x side, y side and diagonal of the torso's quadrant of its cell)
+  is exact below 2 - 1.23 = 0.77 per env step (7.7 m/s).
+The ant walks at ~1 m/s and rarely exceeds 3 m/s (tests/test_ant.py measures it).
+
+Contact pruning as in OGBench's XML: ant geoms have conaffinity 0, so they never pair
+with each other, only with the floor and the walls (13 ant geoms x (1 + walls) pairs);
+walls never pair with the floor or each other (contype 0). MuJoCo and MJX both add the
+two geoms' margins (0.01 + 0.01 = 0.02), so walls and floor keep OGBench's 0.01.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import mujoco
+
+from mjx_gcrl.env import EnvConfig, MazeEnv, add_floor, add_walls
+from mjx_gcrl.mazes import Maze
+
+ANT_REACH = 0.2 * 2 ** 0.5 * 4 + 0.08  # hip aux + leg + 2x ankle lengths, plus the capsule radius
+INIT_Z = 0.75
+# OGBench's geom defaults for the ant and everything it touches (ant.xml <default>).
+CONTACT = dict(margin=0.01, friction=[1.0, 0.5, 0.5], solref=[0.02, 1.0], solimp=[0.8, 0.8, 0.01, 0.5, 2.0])
+# name, hip direction (x, y), ankle axis, ankle range (deg); OGBench's ant.xml order.
+LEGS = (
+    ('front_left_leg', 1, (1, 1), (-1, 1, 0), (30, 70)),
+    ('front_right_leg', 2, (-1, 1), (1, 1, 0), (-70, -30)),
+    ('back_leg', 3, (-1, -1), (-1, 1, 0), (-70, -30)),
+    ('right_back_leg', 4, (1, -1), (1, 1, 0), (30, 70)),
+)
+LEG_GEOMS = {1: ('aux_1_geom', 'left_leg_geom', 'left_ankle_geom'),
+             2: ('aux_2_geom', 'right_leg_geom', 'right_ankle_geom'),
+             3: ('aux_3_geom', 'back_leg_geom', 'third_ankle_geom'),
+             4: ('aux_4_geom', 'rightback_leg_geom', 'fourth_ankle_geom')}
+MOTORS = (4, 1, 2, 3)  # actuator order: (hip_k, ankle_k) for k in this order
+ANT_GEOMS = ('torso_geom',) + sum((LEG_GEOMS[k] for k in (1, 2, 3, 4)), ())
+
+
+def _ant_geom(body, name, **kw):
+    g = body.add_geom(name=name, **kw)
+    g.condim, g.density = 3, 5.0
+    g.contype, g.conaffinity = 3, 0  # bit 1 meets the floor, bit 2 the walls; never each other
+    for k, v in CONTACT.items():
+        setattr(g, k, v)
+    return g
+
+
+def _capsule(body, name, to):
+    return _ant_geom(body, name, type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.08, 0, 0],
+                     fromto=[0, 0, 0, to[0], to[1], 0])
+
+
+def _hinge(body, name, axis, rng):
+    j = body.add_joint(name=name, type=mujoco.mjtJoint.mjJNT_HINGE, axis=axis, range=rng)
+    j.limited = mujoco.mjtLimited.mjLIMITED_TRUE
+    j.armature, j.damping = 1.0, [1.0, 0.0, 0.0]  # damping: linear coefficient first
+    return j
+
+
+def add_ant(spec: mujoco.MjSpec) -> mujoco.MjsBody:
+    """Add OGBench's ant (torso at z 0.75, free joint, 4 legs, 8 motors) to `spec`."""
+    torso = spec.worldbody.add_body(name='torso', pos=[0, 0, INIT_Z])
+    root = torso.add_freejoint(name='root')
+    root.margin = 0.01  # as OGBench's XML (no effect: a free joint has no limit)
+    _ant_geom(torso, 'torso_geom', type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.25, 0, 0])
+    for name, k, (sx, sy), axis, ankle_range in LEGS:
+        aux_geom, leg_geom, ankle_geom = LEG_GEOMS[k]
+        leg = torso.add_body(name=name)
+        _capsule(leg, aux_geom, (0.2 * sx, 0.2 * sy))
+        aux = leg.add_body(name=f'aux_{k}', pos=[0.2 * sx, 0.2 * sy, 0])
+        _hinge(aux, f'hip_{k}', [0, 0, 1], [-30, 30])
+        _capsule(aux, leg_geom, (0.2 * sx, 0.2 * sy))
+        foot = aux.add_body(name=f'foot_{k}', pos=[0.2 * sx, 0.2 * sy, 0])
+        _hinge(foot, f'ankle_{k}', list(axis), list(ankle_range))
+        _capsule(foot, ankle_geom, (0.4 * sx, 0.4 * sy))
+    for k in MOTORS:
+        for joint in (f'hip_{k}', f'ankle_{k}'):
+            a = spec.add_actuator(name=joint, target=joint, trntype=mujoco.mjtTrn.mjTRN_JOINT)
+            a.gear = [30.0, 0, 0, 0, 0, 0]
+            a.ctrlrange, a.ctrllimited = [-1.0, 1.0], mujoco.mjtLimited.mjLIMITED_TRUE
+    return torso
+
+
+def build_ant_spec(maze: Maze | None = None, walls: str = 'local', integrator: str = 'rk4') -> mujoco.MjSpec:
+    """OGBench's ant maze as an MjSpec: the ant, the floor and the maze's walls in the
+    given form (maze=None: the ant on an open floor, no walls). Options are OGBench's
+    (dt 0.02, RK4, Newton, 100 iterations, 50 line-search iterations, pyramidal cones);
+    `spec.compile()` gives the MjModel."""
+    spec = mujoco.MjSpec()
+    spec.compiler.degree = True
+    spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_TRUE
+    spec.option.timestep = 0.02
+    spec.option.integrator = {'rk4': mujoco.mjtIntegrator.mjINT_RK4, 'euler': mujoco.mjtIntegrator.mjINT_EULER}[integrator]
+    add_floor(spec, maze, **CONTACT)
+    add_ant(spec)
+    if maze is not None:
+        add_walls(spec, maze, walls, **CONTACT)
+    return spec
+
+
+class AntMazeEnv(MazeEnv):
+    """OGBench's ant maze in MJX: observation concat(qpos 15, qvel 14), xy first; action in
+    [-1, 1]^8 to the 8 motors (gear 30) for 5 physics steps; success within 0.5 of the goal.
+    Reset, teleport and walls as `MazeEnv` (OGBench's locomaze rules)."""
+
+    frame_skip = 5
+    act_dim = 8
+    success_radius = 0.5
+    num_random_reset_steps = 5
+
+    def __init__(self, cfg: EnvConfig = EnvConfig(body='ant'), maze: Maze | None = None):
+        if cfg.body != 'ant':
+            cfg = dataclasses.replace(cfg, body='ant')
+        super().__init__(cfg, maze)
+
+    def build_model(self) -> mujoco.MjModel:
+        return build_ant_spec(self.maze, self.cfg.walls, self.cfg.integrator).compile()
+
+    def get_obs(self, data):
+        return jnp.concatenate([data.qpos, data.qvel])
+
+    def physics(self, data, action):
+        """ctrl = action, then frame_skip physics steps (walls placed from the torso's cell)."""
+        data = self._place_walls(data)
+        return self._substeps(data.replace(ctrl=jnp.clip(action, -1.0, 1.0)))
