@@ -10,14 +10,14 @@ import time
 import jax
 import numpy as np
 
-from bench.common import table, timed
+from bench.common import ogbench_locomaze, table, timed
 from mjx_gcrl import collect
 from mjx_gcrl.env import EnvConfig, MazeEnv
 
 
 def ogbench_steps_per_s(maze, steps):
     import gymnasium
-    import ogbench  # noqa: F401  (registers the envs)
+    ogbench_locomaze()  # registers the envs
     env = gymnasium.make(f'pointmaze-{maze}-v0', terminate_at_goal=False, max_episode_steps=10**9).unwrapped
     env.reset(seed=0)
     rng = np.random.default_rng(0)
@@ -48,7 +48,8 @@ def main():
             sps = ogbench_steps_per_s(recipe.maze, a.ogbench_steps)
             rows.append(['ogbench CPU env loop (1 core, baseline)', '-', '-', f'{n * recipe.episode_steps / sps:.1f} (est.)',
                          f'{sps:,.0f}', '1.0x'])
-        except ImportError:
+        except ImportError as e:
+            print(f'ogbench baseline unavailable: {e}', flush=True)
             sps = None
     for walls in a.walls:
       for integ in a.integrators:

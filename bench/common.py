@@ -34,3 +34,29 @@ def table(title, header, rows, out_name=None):
         with open(os.path.join(out, out_name.replace('.md', '.json')), 'w') as f:
             json.dump(dict(title=title, header=header, rows=rows, device=str(jax.devices()[0])), f, indent=1)
     return text
+
+
+def ogbench_locomaze():
+    """Register the `ogbench` maze envs for a CPU baseline, on machines without dm_control.
+
+    `import ogbench` also imports its manipulation suite, which needs dm_control; the maze
+    envs do not. If the full import fails for that reason, load `ogbench.locomaze` alone.
+    """
+    import importlib
+    import importlib.util
+    import sys
+    import types
+    try:
+        import ogbench  # noqa: F401
+        return importlib.import_module('ogbench.locomaze')
+    except ImportError as e:
+        spec = importlib.util.find_spec('ogbench')
+        if spec is None or not spec.submodule_search_locations:
+            raise
+        print(f'note: full `import ogbench` failed ({e}); loading ogbench.locomaze alone', flush=True)
+        for name in [m for m in sys.modules if m == 'ogbench' or m.startswith('ogbench.')]:
+            del sys.modules[name]
+        pkg = types.ModuleType('ogbench')
+        pkg.__path__ = list(spec.submodule_search_locations)
+        sys.modules['ogbench'] = pkg
+        return importlib.import_module('ogbench.locomaze')
