@@ -119,6 +119,8 @@ class AntMazeEnv(MazeEnv):
     act_dim = 8
     success_radius = 0.5
     num_random_reset_steps = 5
+    mjx_solver_iterations = None  # the model's own (OGBench's 100 / 50) until measured for the ant
+    mjx_ls_iterations = None
 
     def __init__(self, cfg: EnvConfig = EnvConfig(body='ant'), maze: Maze | None = None):
         if cfg.body != 'ant':

@@ -56,10 +56,12 @@ class EnvConfig:
     unroll_substeps: bool = False
     """Unroll the 5 physics substeps in the graph (longer compile, maybe faster on GPU)."""
     solver_iterations: int | None = None
-    """Constraint solver iterations in MJX (None: the body's default; OGBench's XML has 100)."""
+    """Constraint solver iterations in MJX (None: the body's `mjx_solver_iterations`).
+    OGBench's XML has 100 with tolerance 1e-8, which float32 never reaches: under vmap
+    the solver's while loop then runs all of them for every env."""
     ls_iterations: int | None = None
-    """Line-search iterations per solver iteration in MJX (None: the body's default; OGBench 50).
-    Under vmap every one of them runs, so this multiplies the solver's cost."""
+    """Line-search iterations per solver iteration in MJX (None: the body's
+    `mjx_ls_iterations`; OGBench's XML has 50)."""
 
 
 @struct.dataclass
@@ -177,15 +179,23 @@ class MazeEnv:
     act_dim = 2
     success_radius = 1.0
     num_random_reset_steps = 5
+    # Solver budget of the MJX model. For the point, 4 Newton iterations with 8 line-search
+    # steps give the same trajectories as OGBench's 100 / 50 (max |dxy| vs the ogbench env
+    # 3.65e-5 over 16 x 200 steps either way; 3 / 4 gives 4.2e-4, 2 / 4 gives 1.8e-2) and
+    # run 3.8x faster on the CPU. The C-engine model keeps OGBench's settings.
+    mjx_solver_iterations: int | None = 4
+    mjx_ls_iterations: int | None = 8
 
     def __init__(self, cfg: EnvConfig = EnvConfig(), maze: Maze | None = None):
         self.cfg = cfg
         self.maze = maze if maze is not None else mazes.load_maze(cfg.maze)
         self.mj_model = self.build_model()
-        if cfg.solver_iterations is not None:
-            self.mj_model.opt.iterations = cfg.solver_iterations
-        if cfg.ls_iterations is not None:
-            self.mj_model.opt.ls_iterations = cfg.ls_iterations
+        iterations = cfg.solver_iterations if cfg.solver_iterations is not None else self.mjx_solver_iterations
+        ls_iterations = cfg.ls_iterations if cfg.ls_iterations is not None else self.mjx_ls_iterations
+        if iterations is not None:
+            self.mj_model.opt.iterations = iterations
+        if ls_iterations is not None:
+            self.mj_model.opt.ls_iterations = ls_iterations
         self.model = mjx.put_model(self.mj_model)
         self.tables = mazes.tables(self.maze)
         self.obs_dim = int(jax.eval_shape(self.get_obs, mjx.make_data(self.model)).shape[0])

@@ -100,10 +100,14 @@ class GCValue(nn.Module):
     def rep(self, observations, goals):
         return self.goal_rep(jnp.concatenate([observations, goals], axis=-1))
 
-    def __call__(self, observations, goals):
-        z = goals if self.rep_dim is None else self.rep(observations, goals)
+    def from_rep(self, observations, z):
+        """The heads on concat(s, z) for a given goal input z (phi([s; g]), or g without phi)."""
         v = self.heads(jnp.concatenate([observations, z.astype(observations.dtype)], axis=-1))
         return v[..., 0].astype(_out_dtype(self.dtype))
+
+    def __call__(self, observations, goals):
+        z = goals if self.rep_dim is None else self.rep(observations, goals)
+        return self.from_rep(observations, z)
 
 
 class Gaussian(flax.struct.PyTreeNode):

@@ -238,3 +238,32 @@ def test_registry():
     with pytest.raises(ValueError, match='SpeedGeometry'):
         make_agent('pi-gcivl', jax.random.PRNGKey(0), OBS, ACT, agent_config('pi-gcivl', eikonal={'speed': 'linear'}))
     assert math.isclose(AGENTS['hiql'][1].lr, 3e-4)
+
+
+def test_hiql_batched_value_pass_equals_separate_calls():
+    """actor_value_pass runs the frozen value net once on 5 stacked (state, goal) pairs; the
+    actor losses and their gradients must equal those from one call per pair."""
+    cfg = agent_config('hiql', **TINY)
+    agent = jax.jit(lambda k: HIQLAgent.create(k, OBS, ACT, cfg))(jax.random.PRNGKey(3))
+    batch = make_batch(jax.random.PRNGKey(4))
+    value = agent.params['value']
+    v = lambda s, g: agent.nets.value.apply({'params': value}, s, g)
+    rep = lambda s, g: agent.nets.value.apply({'params': value}, s, g, method=hiql.GCValue.rep)
+    obs, nxt = batch['observations'], batch['next_observations']
+    lg, hg, tg = batch['low_actor_goals'], batch['high_actor_goals'], batch['high_actor_targets']
+    pre = jax.jit(agent.actor_value_pass)(batch)
+    for k, ref in dict(low_v=v(obs, lg), low_next_v=v(nxt, lg), low_rep=rep(obs, lg), high_v=v(obs, hg),
+                       high_target_v=v(tg, hg), high_target_rep=rep(obs, tg)).items():
+        np.testing.assert_allclose(pre[k], ref, rtol=1e-5, atol=1e-6, err_msg=k)
+    # The losses computed from separate calls (the plain definition) and from the pass agree.
+    w_low = jnp.minimum(jnp.exp(3.0 * (v(nxt, lg).mean(0) - v(obs, lg).mean(0))), 100.0)
+
+    def low_ref(p):
+        dist = agent.nets.low_actor.apply({'params': p}, jnp.concatenate([obs, rep(obs, lg)], -1))
+        return -jnp.mean(w_low * dist.log_prob(batch['actions']))
+
+    g_ref = jax.grad(low_ref)(agent.params['low_actor'])
+    g_new = jax.grad(lambda p: agent.low_actor_loss(batch, {'low_actor': p})[0])(agent.params['low_actor'])
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6), g_new, g_ref)
+    np.testing.assert_allclose(agent.low_actor_loss(batch, agent.params)[0], low_ref(agent.params['low_actor']),
+                               rtol=1e-5)

@@ -12,6 +12,7 @@ and `polyak` are shared with GCIVL.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any, NamedTuple, Optional, Tuple
 
@@ -171,37 +172,58 @@ class HIQLAgent(flax.struct.PyTreeNode):
 
     def value_loss(self, batch, grad_params):
         target = self.params['target_value']
-        next_v_t = self._value(target, batch['next_observations'], batch['value_goals'])
-        v_t = self._value(target, batch['observations'], batch['value_goals'])
+        b = batch['observations'].shape[0]
+        # Both target-net passes as one batch of 2B (every sample is independent).
+        v_t_both = self._value(target, jnp.concatenate([batch['next_observations'], batch['observations']]),
+                               jnp.concatenate([batch['value_goals'], batch['value_goals']]))
+        next_v_t, v_t = v_t_both[:, :b], v_t_both[:, b:]
         v = self._value(grad_params['value'], batch['observations'], batch['value_goals'])
         return ivl_value_loss(v, next_v_t, v_t, batch['rewards'], batch['masks'], self.config.discount,
                               self.config.expectile)
 
-    def low_actor_loss(self, batch, grad_params):
-        value, goals = self.params['value'], batch['low_actor_goals']
-        weights, adv = awr_weights(self._value(value, batch['observations'], goals),
-                                   self._value(value, batch['next_observations'], goals), self.config.low_alpha)
-        rep = jax.lax.stop_gradient(self._rep(value, batch['observations'], goals))
+    def actor_value_pass(self, batch):
+        """Everything the two actor losses read from the (frozen) value net, in one pass.
+
+        phi on 5 (state, goal) pairs of B each, the heads on the first 4:
+        V(s, w), V(s', w) for the low actor (w = low_actor_goals), V(s, g), V(s_{t+k}, g)
+        for the high actor, and the representations phi([s; w]) and phi([s; s_{t+k}]).
+        Equal to separate calls (no batch statistics), with 5x fewer, larger kernels.
+        """
+        value = self.params['value']
+        obs, nxt = batch['observations'], batch['next_observations']
+        low_g, high_g, tgt = batch['low_actor_goals'], batch['high_actor_goals'], batch['high_actor_targets']
+        b = obs.shape[0]
+        s = jnp.concatenate([obs, nxt, obs, tgt, obs])
+        z = self._rep(value, s, jnp.concatenate([low_g, low_g, high_g, high_g, tgt]))
+        v = self.nets.value.apply({'params': value}, s[:4 * b], z[:4 * b], method=GCValue.from_rep)
+        v = jax.lax.stop_gradient(v.reshape(v.shape[0], 4, b))
+        z = jax.lax.stop_gradient(z.reshape(5, b, -1))
+        return dict(low_v=v[:, 0], low_next_v=v[:, 1], low_rep=z[0],
+                    high_v=v[:, 2], high_target_v=v[:, 3], high_target_rep=z[4])
+
+    def low_actor_loss(self, batch, grad_params, pre=None):
+        pre = pre if pre is not None else self.actor_value_pass(batch)
+        weights, adv = awr_weights(pre['low_v'], pre['low_next_v'], self.config.low_alpha)
         dist = self.nets.low_actor.apply({'params': grad_params['low_actor']},
-                                         jnp.concatenate([batch['observations'], rep], -1))
+                                         jnp.concatenate([batch['observations'], pre['low_rep']], -1))
         loss = awr_loss(weights, dist.log_prob(batch['actions']))
         return loss, actor_info(loss, weights, adv, dist, batch['actions'])
 
-    def high_actor_loss(self, batch, grad_params):
-        value, goals, targets = self.params['value'], batch['high_actor_goals'], batch['high_actor_targets']
-        weights, adv = awr_weights(self._value(value, batch['observations'], goals),
-                                   self._value(value, targets, goals), self.config.high_alpha)
-        target_rep = jax.lax.stop_gradient(self._rep(value, batch['observations'], targets))
+    def high_actor_loss(self, batch, grad_params, pre=None):
+        pre = pre if pre is not None else self.actor_value_pass(batch)
+        weights, adv = awr_weights(pre['high_v'], pre['high_target_v'], self.config.high_alpha)
+        target_rep = pre['high_target_rep']
         dist = self.nets.high_actor.apply({'params': grad_params['high_actor']},
-                                          jnp.concatenate([batch['observations'], goals], -1))
+                                          jnp.concatenate([batch['observations'], batch['high_actor_goals']], -1))
         loss = awr_loss(weights, dist.log_prob(target_rep))
         return loss, actor_info(loss, weights, adv, dist, target_rep)
 
     def total_loss(self, batch, grad_params, key):
         info = {}
         total = 0.0
-        terms = [('value', self.value_loss), ('low_actor', self.low_actor_loss),
-                 ('high_actor', self.high_actor_loss)]
+        pre = self.actor_value_pass(batch)
+        terms = [('value', self.value_loss), ('low_actor', functools.partial(self.low_actor_loss, pre=pre)),
+                 ('high_actor', functools.partial(self.high_actor_loss, pre=pre))]
         for prefix, fn in terms:
             loss, sub = fn(batch, grad_params)
             total = total + loss
