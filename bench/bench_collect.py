@@ -5,6 +5,7 @@
 
 import argparse
 import dataclasses
+import itertools
 import time
 
 import jax
@@ -37,6 +38,8 @@ def main():
     p.add_argument('--episodes', type=int, default=None)
     p.add_argument('--unroll', nargs='+', type=int, default=[0])
     p.add_argument('--steps', type=int, default=None, help='override the episode length (time scales linearly)')
+    p.add_argument('--solvers', nargs='+', default=['default'],
+                   help="MJX solver budgets 'iterations:ls_iterations' ('default': the body's; OGBench's XML: 100:50)")
     a = p.parse_args()
     recipe = collect.load_recipe(a.dataset)
     if a.steps:
@@ -51,17 +54,18 @@ def main():
         except ImportError as e:
             print(f'ogbench baseline unavailable: {e}', flush=True)
             sps = None
-    for walls in a.walls:
-      for integ in a.integrators:
-        for unroll in a.unroll:
-            env = MazeEnv(EnvConfig(maze=recipe.maze, walls=walls, integrator=integ, unroll_substeps=bool(unroll)))
-            fn = jax.jit(collect.make_collect_episodes(env, recipe))
-            keys = jax.random.split(jax.random.PRNGKey(0), n)
-            first, best, out = timed(fn, keys, repeats=2)
-            tps = n * recipe.episode_steps / best
-            rows.append([f'MJX walls={walls} {integ}' + (' unrolled' if unroll else ''), len(env.mj_model.geom_bodyid), f'{first - best:.1f}',
-                         f'{best:.2f}', f'{tps:,.0f}', f'{tps / sps:.1f}x' if sps else '-'])
-            print(rows[-1], flush=True)
+    for walls, integ, unroll, solver in itertools.product(a.walls, a.integrators, a.unroll, a.solvers):
+        it, ls = (None, None) if solver == 'default' else map(int, solver.split(':'))
+        env = MazeEnv(EnvConfig(maze=recipe.maze, walls=walls, integrator=integ, unroll_substeps=bool(unroll),
+                                solver_iterations=it, ls_iterations=ls))
+        fn = jax.jit(collect.make_collect_episodes(env, recipe))
+        keys = jax.random.split(jax.random.PRNGKey(0), n)
+        first, best, out = timed(fn, keys, repeats=2)
+        tps = n * recipe.episode_steps / best
+        name = f'MJX walls={walls} {integ} solver {env.mj_model.opt.iterations}/{env.mj_model.opt.ls_iterations}'
+        rows.append([name + (' unrolled' if unroll else ''), len(env.mj_model.geom_bodyid), f'{first - best:.1f}',
+                     f'{best:.2f}', f'{tps:,.0f}', f'{tps / sps:.1f}x' if sps else '-'])
+        print(rows[-1], flush=True)
     table(f'{a.dataset}: {n} episodes x {recipe.episode_steps} steps on {jax.devices()[0].device_kind}',
           ['collector', 'geoms', 'compile s', 'run s', 'transitions/s', 'vs ogbench'], rows, 'bench_collect.md')
 
