@@ -1,22 +1,30 @@
 """OGBench's ant maze in MJX: the ant built with `mujoco.MjSpec`, and `AntMazeEnv`.
 
 The body is the classic 4-legged ant of OGBench's locomaze (docs FACTS.md section 2),
-written here field by field; tests/test_ant.py checks the compiled model and its
-trajectories against the `ogbench` package's env.
+written here field by field; tests/test_ant.py checks every compiled model field and
+the trajectories against the `ogbench` package's env (identical on the C engine). The
+start pose is OGBench's: gymnasium's MujocoEnv resets to the model's qpos0 (torso at z
+0.75, joints at 0, outside the ankles' 30-70 deg range), not to the XML's unused
+"init_qpos" numeric (z 0.55, ankles at +-1 rad).
 
-Walls (`EnvConfig.walls`, see mjx_gcrl/env.py) are the point maze's forms. Every point
-of the ant lies within ANT_REACH = 1.21 of the torso centre whatever its joint angles
-(hip capsule 0.28 + leg 0.28 + ankle 0.57 + radius 0.08), 1.23 with the contact margin.
-- "local" (8 boxes on the neighbours of the torso's cell, default) is exact while the
+MJX runs the ant with mjx_gcrl/physics.py: MuJoCo C's RK4 for rotations and its contact
+rules for plane-capsule, capsule-box and sphere-box, so that MJX (float64) follows the
+C engine to ~1e-14 and float32 differs only by rounding, amplified by the ant's chaotic
+contacts.
+
+Walls (`EnvConfig.walls`, see mjx_gcrl/env.py). Every point of the ant lies within
+ANT_REACH = 1.21 of the torso centre whatever its joint angles (hip capsule 0.28 + leg
+0.28 + ankle 0.57 + radius 0.08), 1.23 with the contact margin (0.02, see below), so:
+- "local" (default: 8 boxes on the neighbours of the torso's cell) is exact while the
   torso moves less than 4 - 1.23 = 2.77 in one env step (0.1 s), i.e. below 27 m/s;
 - "near" (3 boxes: the x side, y side and diagonal of the torso's quadrant of its cell)
-  is exact below 2 - 1.23 = 0.77 per env step (7.7 m/s).
-The ant walks at ~1 m/s and rarely exceeds 3 m/s (tests/test_ant.py measures it).
+  is exact while it moves less than 2 - 1.23 = 0.77 per env step (7.7 m/s).
+The ant walks at ~1 m/s; tests/test_ant.py measures the step length on its rollouts.
 
 Contact pruning as in OGBench's XML: ant geoms have conaffinity 0, so they never pair
 with each other, only with the floor and the walls (13 ant geoms x (1 + walls) pairs);
 walls never pair with the floor or each other (contype 0). MuJoCo and MJX both add the
-two geoms' margins (0.01 + 0.01 = 0.02), so walls and floor keep OGBench's 0.01.
+two geoms' margins, so every geom keeps OGBench's 0.01 (contact margin 0.02).
 """
 
 from __future__ import annotations
@@ -25,8 +33,10 @@ import dataclasses
 
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 
-from mjx_gcrl.env import EnvConfig, MazeEnv, add_floor, add_walls
+from mjx_gcrl import physics
+from mjx_gcrl.env import EnvConfig, MazeEnv, add_floor, add_walls, mocap_wall_pos, mocap_wall_table
 from mjx_gcrl.mazes import Maze
 
 ANT_REACH = 0.2 * 2 ** 0.5 * 4 + 0.08  # hip aux + leg + 2x ankle lengths, plus the capsule radius
@@ -133,7 +143,54 @@ class AntMazeEnv(MazeEnv):
     def get_obs(self, data):
         return jnp.concatenate([data.qpos, data.qvel])
 
+    def mjx_step(self, data):
+        return physics.step(self.model, data)
+
     def physics(self, data, action):
         """ctrl = action, then frame_skip physics steps (walls placed from the torso's cell)."""
         data = self._place_walls(data)
         return self._substeps(data.replace(ctrl=jnp.clip(action, -1.0, 1.0)))
+
+
+
+# --- helpers for checks against the C engine (tests, bench) -------------------------------
+
+
+def near_wall_starts(maze: Maze, qpos0, rng, n, offset=(0.6, 1.0), speed=(0.0, 1.0)):
+    """n ant states next to a wall: the torso `offset` from its cell centre towards a wall
+    neighbour (the wall face 1.0-1.4 away: the legs reach 1.21), anywhere along it,
+    OGBench's reset noise, plus `speed` towards the wall. Returns qpos, qvel, direction."""
+    qpos, qvel, toward = [], [], []
+    while len(qpos) < n:
+        i, j = maze.free_ij[rng.integers(maze.num_free)]
+        dirs = [(di, dj) for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)) if maze.grid[i + di, j + dj]]
+        if not dirs:
+            continue
+        di, dj = dirs[rng.integers(len(dirs))]
+        u = np.array([dj, di], float)
+        q = np.asarray(qpos0, float) + rng.uniform(-0.1, 0.1, 15)
+        q[:2] = maze.ij_to_xy((i, j)) + u * rng.uniform(*offset) + u[::-1] * rng.uniform(-1.5, 1.5)
+        v = 0.1 * rng.standard_normal(14)
+        v[:2] += u * rng.uniform(*speed)
+        qpos.append(q), qvel.append(v), toward.append(u)
+    return np.array(qpos), np.array(qvel), np.array(toward)
+
+
+def c_rollout(mj_model, maze, walls, qpos, qvel, acts, frame_skip=5):
+    """The C engine from (qpos, qvel) under acts [T, 8], mocap walls placed per env step as
+    AntMazeEnv does. Returns obs [T, 29] after each step and whether any wall touches the
+    ant (a contact within the margin) at the end of it."""
+    table = mocap_wall_table(maze, walls) if walls in ('local', 'near') else None
+    wall = mj_model.geom_conaffinity == 2
+    d = mujoco.MjData(mj_model)
+    d.qpos[:], d.qvel[:] = qpos, qvel
+    obs, touch = [], []
+    for a in acts:
+        if table is not None:
+            d.mocap_pos[:] = mocap_wall_pos(table, d.qpos[:2])
+        d.ctrl[:] = a
+        mujoco.mj_step(mj_model, d, nstep=frame_skip)
+        obs.append(np.concatenate([d.qpos, d.qvel]))
+        g = d.contact.geom[:d.ncon]
+        touch.append(bool(wall[g].any()) if d.ncon else False)
+    return np.array(obs), np.array(touch)

@@ -238,12 +238,16 @@ class MazeEnv:
             return data
         return data.replace(mocap_pos=mocap_wall_pos(self._wall_table, data.qpos[:2]))
 
+    def mjx_step(self, data):
+        """One physics step (the ant's follows the C engine: mjx_gcrl/physics.py)."""
+        return mjx.step(self.model, data)
+
     def _substeps(self, data):
         if self.cfg.unroll_substeps:
             for _ in range(self.frame_skip):
-                data = mjx.step(self.model, data)
+                data = self.mjx_step(data)
             return data
-        return jax.lax.fori_loop(0, self.frame_skip, lambda _, d: mjx.step(self.model, d), data)
+        return jax.lax.fori_loop(0, self.frame_skip, lambda _, d: self.mjx_step(d), data)
 
     def physics(self, data, action):
         """OGBench's point step rule: qpos += 0.2 a, qvel = 0, then frame_skip physics steps."""
