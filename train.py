@@ -4,6 +4,7 @@ A missing dataset is generated first with MJX. Examples:
   python train.py
   python train.py --env pointmaze-large-stitch --agent hiql --seeds 8
   python train.py --resume runs/<run>
+  python train.py --distributed ...    # on every host of a multi-host job (see README)
 """
 
 import sys
@@ -15,6 +16,9 @@ from mjx_gcrl.config import TrainConfig
 
 def main(argv=None):
     cfg = tyro.cli(TrainConfig, args=argv)
+    if cfg.distributed:  # before anything touches a device; imports jax only after --help was served
+        from mjx_gcrl import sharding
+        sharding.initialize_distributed()
     from mjx_gcrl.runner import train_run  # import jax only after --help has been served
 
     try:

@@ -1,7 +1,8 @@
 """Offline dataset generation with the MJX env: vmap over episodes, lax.scan over time.
 
 Recipes (OGBench's, FACTS.md section 3) are JSON cards in `datasets/<name>.json`; a
-user adds a dataset by adding a card. Output is OGBench's file layout.
+user adds a dataset by adding a card. Output is OGBench's file layout. The episode batch
+is split over a device mesh (mjx_gcrl.sharding); the numbers do not depend on its size.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_gcrl import mazes
+from mjx_gcrl import mazes, sharding
 from mjx_gcrl.env import EnvConfig, MazeEnv
 
 DATASETS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'datasets')
@@ -142,21 +143,37 @@ def make_collect_episodes(env: MazeEnv, recipe: Recipe):
     return jax.vmap(episode)
 
 
+def make_collect(env: MazeEnv, recipe: Recipe, mesh):
+    """Returns episodes(keys [E]) -> dict of [E', T, ...] arrays with the episode axis split
+    over `mesh`; pure, call inside jit. E' is E padded to a multiple of the mesh size (the
+    last key repeated): episodes E: are the padding, for the caller to drop."""
+    episodes = make_collect_episodes(env, recipe)
+
+    def run(keys):
+        keys = sharding.constrain_spread(sharding.pad_leading(keys, mesh.size), mesh)
+        return sharding.constrain_spread(episodes(keys), mesh)
+
+    return run
+
+
 def collect(recipe: Recipe, env: MazeEnv | None = None, num_episodes: int | None = None, seed: int | None = None,
-            val_episodes: int = 0):
+            val_episodes: int = 0, mesh=None):
     """Generate episodes -> OGBench arrays (numpy). With `val_episodes`, returns
     (train, val): the validation episodes (seeded with seed + 1) run in the same compiled
-    call, so generating both costs one compilation."""
+    call, so generating both costs one compilation. The episodes are split over `mesh`
+    (default: every visible device)."""
     env = env or MazeEnv(EnvConfig(body=recipe.body, maze=recipe.maze))
+    mesh = sharding.make_mesh() if mesh is None else mesh
     n = recipe.num_episodes if num_episodes is None else num_episodes
     seed = recipe.seed if seed is None else seed
     keys = jax.random.split(jax.random.PRNGKey(seed), n)
     if val_episodes:
         keys = jnp.concatenate([keys, jax.random.split(jax.random.PRNGKey(seed + 1), val_episodes)])
-    rec = jax.device_get(jax.jit(make_collect_episodes(env, recipe))(keys))
+    keys = sharding.put_spread(sharding.pad_leading(keys, mesh.size), mesh)
+    rec = sharding.to_host(jax.jit(make_collect(env, recipe, mesh))(keys))
     parts = [_to_arrays({k: v[:n] for k, v in rec.items()})]
     if val_episodes:
-        parts.append(_to_arrays({k: v[n:] for k, v in rec.items()}))
+        parts.append(_to_arrays({k: v[n:n + val_episodes] for k, v in rec.items()}))
     return tuple(parts) if val_episodes else parts[0]
 
 
@@ -178,8 +195,9 @@ def checksum(arrays: dict[str, np.ndarray]) -> str:
 
 
 def write_dataset(name: str, out_dir: str = DATASETS_DIR, num_episodes: int | None = None,
-                  seed: int | None = None, recipe: Recipe | None = None, log=print) -> dict:
-    """Generate NAME-v0.npz and NAME-v0-val.npz (+ NAME-v0.card.json) in out_dir."""
+                  seed: int | None = None, recipe: Recipe | None = None, log=print, devices: int = 0) -> dict:
+    """Generate NAME-v0.npz and NAME-v0-val.npz (+ NAME-v0.card.json) in out_dir, with the
+    episodes split over the first `devices` devices (0: all)."""
     from mjx_gcrl import data  # local: data imports nothing from here, keep import order loose
 
     recipe = recipe or load_recipe(name)
@@ -191,7 +209,7 @@ def write_dataset(name: str, out_dir: str = DATASETS_DIR, num_episodes: int | No
                 files={})
     t0 = time.perf_counter()
     n_val = max(1, n // 10)
-    train, val = collect(recipe, env, n, seed, val_episodes=n_val)
+    train, val = collect(recipe, env, n, seed, val_episodes=n_val, mesh=sharding.make_mesh(devices))
     secs = time.perf_counter() - t0
     card['seconds'] = round(secs, 2)
     for suffix, count, arrays in (('', n, train), ('-val', n_val, val)):

@@ -40,7 +40,7 @@ class TrainConfig:
     run_dir: Optional[str] = None
     """Run directory; default runs/<env>-<agent>-<time>."""
     resume: Optional[str] = None
-    """Continue the run in this directory from its last checkpoint (other flags are ignored)."""
+    """Continue the run in this directory from its last checkpoint (flags but devices/distributed/progress ignored)."""
     hidden_dims: Optional[tuple[int, ...]] = None
     """Override every MLP's hidden sizes (OGBench: 512 512 512); for small tests."""
     eikonal_weight: Optional[float] = None
@@ -59,6 +59,10 @@ class TrainConfig:
     """Actor-goal mix (current, trajectory, random); preset 0 1 0, stitch 0 0.5 0.5, explore 0 0 1."""
     dtype: Literal['float32', 'bfloat16'] = 'float32'
     """Matmul compute dtype of the networks (parameters stay float32)."""
+    devices: int = 0
+    """Devices the seeds are split over (0: as many visible ones as split --seeds evenly); must divide --seeds."""
+    distributed: bool = False
+    """Several hosts: call jax.distributed.initialize() first (it reads JAX_COORDINATOR_ADDRESS etc.; see README)."""
     progress: bool = True
     """Show a progress bar."""
 
@@ -75,7 +79,7 @@ def parse_env_name(name: str) -> tuple[str, str, str]:
 
 def check(cfg: TrainConfig) -> TrainConfig:
     """Refuse impossible configs before anything compiles."""
-    from mjx_gcrl import agents, collect
+    from mjx_gcrl import agents, collect, sharding
 
     if cfg.agent not in agents.AGENTS:
         raise ValueError(f'unknown agent {cfg.agent!r}; available: {", ".join(sorted(agents.AGENTS))}')
@@ -94,6 +98,7 @@ def check(cfg: TrainConfig) -> TrainConfig:
                          f'({chunk_steps(cfg)})')
     if cfg.discount is not None and not 0 < cfg.discount < 1:
         raise ValueError(f'discount must be in (0, 1), got {cfg.discount}')
+    sharding.mesh_size(cfg.devices, cfg.seeds)  # the devices exist and split the seeds evenly
     presets(cfg)  # builds and checks the agent and sampler configs
     return cfg
 

@@ -7,26 +7,34 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
+from mjx_gcrl import sharding
 from mjx_gcrl.env import MazeEnv
 
 # policy(obs [d], goal_obs [d], key) -> action [a]
 Policy = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 
 
-def make_evaluate(env: MazeEnv, num_episodes: int, episode_length: int | None = None):
+def make_evaluate(env: MazeEnv, num_episodes: int, episode_length: int | None = None, mesh=None):
     """Returns `run(policy, key) -> dict(success, per_task, steps)`, pure; call it inside jit.
 
     Episodes end on success: a finished episode is frozen for the remaining steps.
+    With `mesh`, the tasks x episodes batch is split over it (padded to a multiple of its
+    size with repeats of the last episode, which are left out of the results). Leave it None
+    when vmapping over seeds that already sit on a mesh (the Trainer does).
     """
     length = env.cfg.episode_length if episode_length is None else episode_length
+    n = env.num_tasks * num_episodes
     tasks = jnp.repeat(jnp.arange(env.num_tasks), num_episodes)
+
+    def place(x):
+        return x if mesh is None else sharding.constrain_spread(sharding.pad_leading(x, mesh.size), mesh)
 
     def run(policy: Policy, key):
         k_reset, k_run = jax.random.split(key)
-        states = jax.vmap(env.reset)(jax.random.split(k_reset, tasks.shape[0]), tasks)
+        states = jax.vmap(env.reset)(*place((jax.random.split(k_reset, n), tasks)))
 
         def body(states, k):
-            keys = jax.random.split(k, tasks.shape[0])
+            keys = place(jax.random.split(k, n))
             actions = jax.vmap(policy)(states.obs, states.goal_obs, keys)
             # Finished episodes are frozen: stepping them would waste nothing under vmap but
             # could teleport them out of the goal; freezing keeps the final state meaningful.
@@ -35,6 +43,7 @@ def make_evaluate(env: MazeEnv, num_episodes: int, episode_length: int | None = 
             return new, None
 
         states, _ = jax.lax.scan(body, states, jax.random.split(k_run, length))
+        states = jax.tree.map(lambda x: x[:n], states)
         success = states.done.astype(jnp.float32).reshape(env.num_tasks, num_episodes)
         per_task = success.mean(axis=1)
         return dict(success=per_task.mean(), per_task=per_task, steps=jnp.where(states.done, states.t, length)

@@ -3,6 +3,8 @@
 Run directory layout: config.json, metrics.csv (one row per chunk and seed), eval.csv (one
 row per evaluation and seed), tb/ (TensorBoard events, seed means), checkpoints/ (orbax),
 results.json (final success per task: mean and std over seeds, with the config).
+With several hosts (train.py --distributed) every process runs this loop on its share of
+the devices and process 0 alone writes the files (checkpoints are written by all, via orbax).
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import time
 import jax
 import numpy as np
 
-from mjx_gcrl import collect, config, data
+from mjx_gcrl import collect, config, data, sharding
 from mjx_gcrl.checkpoint import Checkpoints
 from mjx_gcrl.config import TrainConfig
 from mjx_gcrl.trainer import eval_keys, seed_keys, trainer_for
@@ -26,7 +28,14 @@ class TrainingError(RuntimeError):
     """Training cannot continue (e.g. non-finite losses); the last checkpoint is kept."""
 
 
+def _writes() -> bool:
+    """Only process 0 writes run files (every process holds the same host values)."""
+    return jax.process_index() == 0
+
+
 def atomic_write(path: str, text: str) -> None:
+    if not _writes():
+        return
     tmp = f'{path}.tmp{os.getpid()}'
     with open(tmp, 'w') as f:
         f.write(text)
@@ -38,14 +47,17 @@ def atomic_write(path: str, text: str) -> None:
 def ensure_dataset(cfg: TrainConfig, log=print) -> str:
     path = os.path.join(cfg.dataset_dir, collect.file_stem(cfg.env) + '.npz')
     if not os.path.isfile(path):
+        if jax.process_count() > 1:
+            raise FileNotFoundError(f'{path} not found; with several hosts generate it first (python collect.py '
+                                    f'--dataset {cfg.env} --out-dir {cfg.dataset_dir}) where every host can read it')
         log(f'{path} not found: generating it with MJX (collect.py --dataset {cfg.env})')
-        collect.write_dataset(cfg.env, cfg.dataset_dir, num_episodes=cfg.num_episodes, log=log)
+        collect.write_dataset(cfg.env, cfg.dataset_dir, num_episodes=cfg.num_episodes, log=log, devices=cfg.devices)
     return path
 
 
 def _truncate_csv(path: str, max_step: int) -> None:
     """On resume, drop rows written after the checkpoint we restart from."""
-    if not os.path.isfile(path):
+    if not _writes() or not os.path.isfile(path):
         return
     with open(path) as f:
         rows = list(csv.reader(f))
@@ -56,6 +68,8 @@ def _truncate_csv(path: str, max_step: int) -> None:
 
 
 def _append_rows(path: str, header: list[str], rows: list[list]) -> None:
+    if not _writes():
+        return
     new = not os.path.isfile(path)
     with open(path, 'a') as f:
         if new:
@@ -84,7 +98,9 @@ def train_run(cfg: TrainConfig, log=print) -> dict:
         if not os.path.isfile(cfg_path):
             raise FileNotFoundError(f'--resume {run_dir}: no config.json there, so it is not a run directory')
         with open(cfg_path) as f:
-            cfg = dataclasses.replace(config.from_json(f.read()), resume=None, progress=cfg.progress)
+            # devices / distributed describe the machine, not the run: take them from this command
+            cfg = dataclasses.replace(config.from_json(f.read()), resume=None, progress=cfg.progress,
+                                      devices=cfg.devices, distributed=cfg.distributed)
     else:
         config.check(cfg)
         run_dir = cfg.run_dir or os.path.join('runs', f'{cfg.env}-{cfg.agent}-{time.strftime("%Y%m%d-%H%M%S")}')
@@ -100,7 +116,9 @@ def train_run(cfg: TrainConfig, log=print) -> dict:
         atomic_write(os.path.join(run_dir, 'config.json'), json.dumps(dict(
             train=json.loads(config.to_json(cfg)), agent=json.loads(config.to_json(tr.agent_cfg)),
             sampler=json.loads(config.to_json(tr.sampler_cfg))), indent=1))
-    keys = seed_keys(cfg)
+    keys, ds = tr.place(seed_keys(cfg), ds)
+    log(f'{cfg.seeds} seed(s) on {tr.mesh.size} of {jax.device_count()} device(s) ({jax.devices()[0].device_kind}, '
+        f'{jax.process_count()} process(es))')
     states = tr.init(keys, tr.geometry(ds))
     ckpt = Checkpoints(os.path.join(run_dir, 'checkpoints'))
     step = 0
@@ -116,7 +134,7 @@ def train_run(cfg: TrainConfig, log=print) -> dict:
     metric_names = None
     while step < cfg.train_steps:
         states, metrics = tr.run_chunk(states, ds)
-        metrics = jax.device_get(metrics)
+        metrics = sharding.to_host(metrics)
         step += tr.chunk
         if int(np.sum(metrics['nonfinite'])):
             raise TrainingError(f'non-finite losses in the chunk ending at step {step} (seeds '
@@ -130,7 +148,7 @@ def train_run(cfg: TrainConfig, log=print) -> dict:
         for k in metric_names:
             tb and tb.add_scalar(k, float(np.mean(metrics[k])), step)
         if step % cfg.eval_interval == 0 or step == cfg.train_steps:
-            ev = jax.device_get(tr.evaluate(states, eval_keys(keys, step)))
+            ev = sharding.to_host(tr.evaluate(states, eval_keys(keys, step)))
             summary = summarize(cfg, ev, step, tr.env.num_tasks)
             _append_rows(os.path.join(run_dir, 'eval.csv'),
                          ['step', 'seed', 'success'] + [f'task{t + 1}' for t in range(tr.env.num_tasks)],
@@ -145,13 +163,15 @@ def train_run(cfg: TrainConfig, log=print) -> dict:
     tb and tb.close()
     ckpt.close()
     if summary is None:  # resumed a finished run: evaluate the final state again
-        summary = summarize(cfg, jax.device_get(tr.evaluate(states, eval_keys(keys, step))), step, tr.env.num_tasks)
+        summary = summarize(cfg, sharding.to_host(tr.evaluate(states, eval_keys(keys, step))), step, tr.env.num_tasks)
     summary['wall_clock_s'] = round(time.perf_counter() - t0, 1)
     atomic_write(os.path.join(run_dir, 'results.json'), json.dumps(summary, indent=1))
     return summary
 
 
 def _tensorboard(run_dir):
+    if not _writes():
+        return None
     try:
         from tensorboardX import SummaryWriter
     except ImportError:
@@ -160,7 +180,7 @@ def _tensorboard(run_dir):
 
 
 def _progress(cfg, step):
-    if not cfg.progress:
+    if not cfg.progress or not _writes():
         return None
     from tqdm import tqdm
     return tqdm(total=cfg.train_steps, initial=step, unit='upd', dynamic_ncols=True)

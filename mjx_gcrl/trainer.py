@@ -5,6 +5,10 @@ Two ways to run the same pieces:
   calls them between chunks for logs, progress and checkpoints.
 - `make_train(cfg)(keys)`: the whole run (optionally collecting the dataset first) as one
   jitted program, for sweeps and benchmarks.
+
+Both place arrays the same way (mjx_gcrl.sharding): seeds split over the Trainer's mesh,
+the dataset replicated; the pure pieces carry the sharding constraints, so any jit of
+them (one device or many) runs the same program.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from mjx_gcrl import agents, collect, config, data, eikonal, evaluate
+from mjx_gcrl import agents, collect, config, data, eikonal, evaluate, sharding
 from mjx_gcrl.config import TrainConfig
 from mjx_gcrl.env import EnvConfig, MazeEnv
 
@@ -39,8 +43,8 @@ def _cached_trainer(cfg: TrainConfig, obs_dim, act_dim):
 def trainer_for(cfg: TrainConfig, obs_dim: int | None = None, act_dim: int | None = None) -> 'Trainer':
     """A Trainer for cfg, shared between calls in one process (so a resumed or re-evaluated
     run reuses the traced and compiled functions). Fields that do not change the compiled
-    programs (run_dir, resume, progress) are not part of the key."""
-    key = dataclasses.replace(cfg, run_dir=None, resume=None, progress=False)
+    programs (run_dir, resume, progress, distributed) are not part of the key."""
+    key = dataclasses.replace(cfg, run_dir=None, resume=None, progress=False, distributed=False)
     return _cached_trainer(key, obs_dim, act_dim)
 
 
@@ -61,10 +65,18 @@ class Trainer:
         self.obs_dim = obs_dim or self.env.obs_dim
         self.act_dim = act_dim or self.env.act_dim
         self.chunk = config.chunk_steps(cfg)
+        self.mesh = sharding.make_mesh(sharding.mesh_size(cfg.devices, cfg.seeds))
+        # No mesh for the evaluator: it is vmapped over seeds that already sit on the mesh,
+        # so each device rolls out its own seeds' episodes.
         self._eval = evaluate.make_evaluate(self.env, cfg.eval_episodes)
-        self.init = jax.jit(self._init)
-        self.run_chunk = jax.jit(self._run_chunk)
-        self.evaluate = jax.jit(self._evaluate)
+        per_seed = sharding.spread(self.mesh)
+        self.init = jax.jit(self._init, out_shardings=per_seed)
+        self.run_chunk = jax.jit(self._run_chunk, out_shardings=per_seed)
+        self.evaluate = jax.jit(self._evaluate, out_shardings=per_seed)
+
+    def place(self, keys, dataset: data.Dataset):
+        """Host seed keys and dataset -> global arrays: keys split over the mesh, dataset replicated."""
+        return sharding.put_spread(keys, self.mesh), sharding.put_replicated(dataset, self.mesh)
 
     # --- pieces (pure) ------------------------------------------------------------------
 
@@ -79,7 +91,9 @@ class Trainer:
         return TrainState(agent=agent, key=k_state, step=jnp.zeros((), jnp.int32))
 
     def _init(self, keys, geometry):
-        return jax.vmap(self._init_one, in_axes=(0, None))(keys, geometry)
+        keys = sharding.constrain_spread(keys, self.mesh)
+        geometry = sharding.constrain_replicated(geometry, self.mesh)
+        return sharding.constrain_spread(jax.vmap(self._init_one, in_axes=(0, None))(keys, geometry), self.mesh)
 
     def _chunk_one(self, state: TrainState, dataset: data.Dataset, num_steps: int):
         def body(carry, _):
@@ -95,7 +109,10 @@ class Trainer:
         return TrainState(agent=agent, key=key, step=state.step + num_steps), metrics
 
     def _run_chunk(self, states, dataset):
-        return jax.vmap(self._chunk_one, in_axes=(0, None, None))(states, dataset, self.chunk)
+        states = sharding.constrain_spread(states, self.mesh)
+        dataset = sharding.constrain_replicated(dataset, self.mesh)
+        out = jax.vmap(self._chunk_one, in_axes=(0, None, None))(states, dataset, self.chunk)
+        return sharding.constrain_spread(out, self.mesh)
 
     def _evaluate_one(self, state: TrainState, key):
         def policy(obs, goal, k):
@@ -104,7 +121,8 @@ class Trainer:
 
     def _evaluate(self, states, keys):
         """keys: [S] per-seed evaluation keys (see eval_keys)."""
-        return jax.vmap(self._evaluate_one)(states, keys)
+        states, keys = sharding.constrain_spread((states, keys), self.mesh)
+        return sharding.constrain_spread(jax.vmap(self._evaluate_one)(states, keys), self.mesh)
 
 
 def eval_keys(seed_keys_, step):
@@ -118,11 +136,14 @@ def make_train(cfg: TrainConfig, collect_dataset: bool = True, num_episodes: int
 
     With `collect_dataset`, the dataset is generated inside the same program from the
     card's recipe (its own seed, so every training seed sees the same data); otherwise
-    pass a Dataset. `evals` has one entry per eval_interval (plus the end)."""
+    pass a Dataset. `evals` has one entry per eval_interval (plus the end).
+
+    Collection splits its episodes over the Trainer's mesh, then the dataset is replicated
+    (one all-gather); training and evaluation split the seeds."""
     tr = Trainer(cfg)
     n_chunks_per_eval = max(1, cfg.eval_interval // tr.chunk)
     n_evals = -(-cfg.train_steps // (tr.chunk * n_chunks_per_eval))
-    collector = collect.make_collect_episodes(tr.env, tr.recipe)
+    collector = collect.make_collect(tr.env, tr.recipe, tr.mesh)
     n_eps = num_episodes or tr.recipe.num_episodes
 
     def train(keys, dataset=None):
@@ -130,7 +151,8 @@ def make_train(cfg: TrainConfig, collect_dataset: bool = True, num_episodes: int
             if not collect_dataset:
                 raise ValueError('make_train: pass a dataset or set collect_dataset=True')
             rec = collector(jax.random.split(jax.random.PRNGKey(tr.recipe.seed), n_eps))
-            dataset = dataset_from_episodes(rec)
+            dataset = dataset_from_episodes(jax.tree.map(lambda x: x[:n_eps], rec))
+        dataset = sharding.constrain_replicated(dataset, tr.mesh)
         states = tr._init(keys, tr.geometry(dataset))
 
         def period(states, _):
