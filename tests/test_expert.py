@@ -1,0 +1,256 @@
+"""PPO pieces against hand-computed values, PPO learning a toy task, the direction env's
+reward, and the shipped ant expert walking where it is told."""
+
+import math
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+from mjx_gcrl import expert, ppo
+
+# --- PPO pieces, by hand ------------------------------------------------------------------
+
+
+def test_gae_by_hand():
+    # discount 0.9, lambda 0.5; step 1 terminates, step 2 is truncated (bootstraps, cuts the trace).
+    r = jnp.array([1.0, 2.0, 3.0])
+    v = jnp.array([0.5, 0.5, 0.5])
+    v_next = jnp.array([0.4, 0.6, 0.7])
+    term = jnp.array([0.0, 1.0, 0.0])
+    done = jnp.array([0.0, 1.0, 1.0])
+    adv, ret = ppo.gae(r, v, v_next, term, done, 0.9, 0.5)
+    # deltas: 1 + .9*.4 - .5 = .86;  2 - .5 = 1.5;  3 + .9*.7 - .5 = 3.13
+    # A2 = 3.13;  A1 = 1.5 (done cuts);  A0 = .86 + .45 * 1.5 = 1.535
+    np.testing.assert_allclose(adv, [1.535, 1.5, 3.13], rtol=1e-6)
+    np.testing.assert_allclose(ret, [2.035, 2.0, 3.63], rtol=1e-6)
+
+
+def test_ppo_terms_by_hand():
+    cfg = ppo.PPOConfig(clip_eps=0.2, value_coef=0.5, entropy_coef=0.01)
+    total, info = ppo.ppo_terms(new_logp=jnp.log(jnp.array([1.5, 0.5])), old_logp=jnp.zeros(2),
+                                adv=jnp.array([3.0, 1.0]),          # normalised -> [1, -1]
+                                values=jnp.array([1.0, 2.0]), returns=jnp.array([0.0, 4.0]),
+                                entropy=jnp.array([1.0, 3.0]), cfg=cfg)
+    # surrogate: min(1.5*1, 1.2*1) = 1.2;  min(0.5*-1, 0.8*-1) = -0.8  -> policy loss -0.2
+    # value: 0.5 * mean(1, 4) = 1.25;  entropy 2;  total = -0.2 + 0.625 - 0.02
+    np.testing.assert_allclose(info['policy_loss'], -0.2, rtol=1e-6)
+    np.testing.assert_allclose(info['value_loss'], 1.25, rtol=1e-6)
+    np.testing.assert_allclose(total, 0.405, rtol=1e-6)
+    np.testing.assert_allclose(info['approx_kl'], ((0.5 - math.log(1.5)) + (-0.5 - math.log(0.5))) / 2, rtol=1e-5)
+    assert float(info['clip_frac']) == 1.0
+
+
+def test_gaussian_by_hand():
+    lp = ppo.gaussian_log_prob(jnp.array([0.5]), jnp.array([0.0]), jnp.array([2.0]))
+    np.testing.assert_allclose(lp, -0.5 * 0.25 ** 2 - math.log(2) - 0.5 * math.log(2 * math.pi), rtol=1e-6)
+    np.testing.assert_allclose(ppo.gaussian_entropy(jnp.array([2.0, 1.0])),
+                               math.log(2) + 1 + math.log(2 * math.pi), rtol=1e-6)
+    # log(1 - tanh(u)^2) at u = 0, 1, -30 (saturated: about 2 log 2 - 60, no overflow)
+    np.testing.assert_allclose(ppo.tanh_log_det(jnp.array([[0.0], [1.0], [-30.0]])),
+                               [0.0, math.log(1 - math.tanh(1.0) ** 2), 2 * math.log(2) - 60], rtol=1e-5)
+    # tanh-Gaussian entropy at u = mean + std * eps = 0.5 + 2 * 0.25 = 1
+    np.testing.assert_allclose(ppo.tanh_gaussian_entropy(jnp.array([0.5]), jnp.array([2.0]), jnp.array([0.25])),
+                               math.log(2) + 0.5 * (1 + math.log(2 * math.pi)) + math.log(1 - math.tanh(1.0) ** 2),
+                               rtol=1e-6)
+
+
+def test_normalizer_matches_numpy():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(3, 2, (50, 4)), rng.normal(-1, 0.5, (30, 4))
+    n = ppo.Normalizer.create(4).update(jnp.asarray(a)).update(jnp.asarray(b))
+    both = np.concatenate([a, b])
+    np.testing.assert_allclose(n.mean, both.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(n.std, both.std(0), rtol=1e-5)
+
+
+# --- PPO end to end on a toy task ---------------------------------------------------------
+
+
+@struct.dataclass
+class _ToyState:
+    obs: jax.Array
+    reward: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+    final_obs: jax.Array
+    metrics: dict
+    key: jax.Array
+    t: jax.Array
+
+
+class _Toy:
+    """Observation: a random unit direction; reward = a . d; best mean reward 4/pi ~ 1.27."""
+
+    obs_dim, act_dim = 2, 2
+
+    def reset(self, key):
+        k1, k2 = jax.random.split(key)
+        z = jnp.zeros(())
+        d = expert.random_direction(k1)
+        return _ToyState(obs=d, reward=z, terminated=z > 1, truncated=z > 1, final_obs=d, metrics=dict(r=z),
+                         key=k2, t=jnp.zeros((), jnp.int32))
+
+    def step(self, s, a):
+        k1, k2 = jax.random.split(s.key)
+        r = jnp.dot(a, s.obs)
+        d = expert.random_direction(k1)
+        return _ToyState(obs=d, reward=r, terminated=jnp.zeros((), bool), truncated=(s.t + 1) % 10 == 0,
+                         final_obs=d, metrics=dict(r=r), key=k2, t=s.t + 1)
+
+
+def _toy_ppo():
+    return ppo.PPO(_Toy(), ppo.PPOConfig(num_envs=64, unroll_length=8, num_minibatches=4, policy_hidden=(32, 32),
+                                         value_hidden=(32, 32)))
+
+
+def test_ppo_learns_toy_task():
+    agent = _toy_ppo()
+    ts = agent.init(jax.random.PRNGKey(0))
+    ts, first = agent.train_chunk(ts, 5)
+    for _ in range(5):
+        ts, last = agent.train_chunk(ts, 10)
+    assert float(first['reward']) < 0.8 and float(last['reward']) > 1.0, (first['reward'], last['reward'])
+    assert int(ts.iteration) == 55
+
+
+def test_ppo_ratio_starts_at_one():
+    # The rollout's stored log-probs are the loss's log-probs at the same params and statistics.
+    agent = _toy_ppo()
+    ts = agent.init(jax.random.PRNGKey(1))
+    ts = ts.replace(norm=ts.norm.update(jax.random.normal(jax.random.PRNGKey(2), (100, 2))))
+    _, traj = agent.rollout(ts.params, ts.norm, ts.env_state, jax.random.PRNGKey(3))
+    batch = dict(obs=traj.obs, u=traj.u, log_prob=traj.log_prob, adv=traj.reward, ret=traj.reward)
+    _, info = agent.loss(ts.params, ts.norm, jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), batch),
+                         jax.random.PRNGKey(4))
+    assert abs(float(info['approx_kl'])) < 1e-6 and float(info['clip_frac']) == 0.0
+
+
+# --- the direction env and the shipped expert ---------------------------------------------
+# One compiled program serves every ant check (an ant step costs ~50 s to compile on a CPU):
+# 3 scenarios x 3 envs x 50 steps, computed once per session and shared by xdist workers.
+
+T, EVERY = 50, 25
+
+
+def _rollouts():
+    env = expert.DirectionEnv(expert.DirectionEnvConfig(healthy_reward=0.0, ctrl_cost=0.0, direction_every=EVERY))
+    shipped = os.path.isfile(expert.ASSET_PATH)
+    if shipped:
+        params, mean, std, card = expert.load_expert_file()
+        net = ppo.TanhGaussianPolicy(tuple(card['policy_hidden']), expert.ACT_DIM, card['min_std'])
+    else:  # an untrained policy: the env checks still run
+        net = ppo.TanhGaussianPolicy((8,), expert.ACT_DIM)
+        params = net.init(jax.random.PRNGKey(0), jnp.zeros((1, expert.OBS_DIM)))['params']
+        mean, std = jnp.zeros(expert.OBS_DIM), jnp.ones(expert.OBS_DIM)
+
+    def run(s, w, acts):
+        def body(s, a):
+            x = jnp.clip((s.obs - mean) / std, -10, 10)
+            nxt = env.step(s, jnp.clip(w * jnp.tanh(net.apply({'params': params}, x)[0]) + a, -1, 1))
+            return nxt, dict(xy0=s.data.qpos[:2], xy1=nxt.data.qpos[:2], dir=s.direction, obs=nxt.obs,
+                             qpos=nxt.data.qpos, qvel=nxt.data.qvel, reward=nxt.reward,
+                             terminated=nxt.terminated, t=nxt.t, next_dir=nxt.direction)
+        return jax.lax.scan(body, s, acts)[1]
+
+    keys = jax.random.split(jax.random.PRNGKey(0), 9)
+    s = jax.vmap(env.reset)(keys)
+    flip = jnp.array([0.0, 1.0, 0.0, 0.0])  # scenario 1: upside down at the start
+    qpos = s.data.qpos.at[3:6, 3:7].set(flip)
+    s = s.replace(data=s.data.replace(qpos=qpos))
+    w = jnp.repeat(jnp.array([0.0, 0.0, 1.0]), 3)  # scenario 0: random actions; 2: the expert
+    acts = jax.random.uniform(jax.random.PRNGKey(1), (9, T, expert.ACT_DIM), minval=-1, maxval=1)
+    acts = acts * jnp.repeat(jnp.array([1.0, 0.0, 0.0]), 3)[:, None, None]
+    out = jax.jit(jax.vmap(run))(s, w, acts)
+    out = {k: np.asarray(v) for k, v in out.items()}
+    out['shipped'] = np.array(shipped)
+    out['qpos0_z'] = np.array(env.mj_model.qpos0[2])
+    return out
+
+
+@pytest.fixture(scope='module')
+def rollouts(tmp_path_factory):
+    import fcntl
+
+    # Under xdist the workers' temp dirs share this session's root; without it, basetemp is it.
+    root = tmp_path_factory.getbasetemp()
+    root = root.parent if os.environ.get('PYTEST_XDIST_WORKER') else root
+    path = root / 'expert_rollouts.npz'
+    with open(root / 'expert_rollouts.lock', 'w') as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not path.exists():
+            np.savez(root / 'expert_rollouts.tmp.npz', **_rollouts())
+            os.replace(root / 'expert_rollouts.tmp.npz', path)
+    with np.load(path) as f:
+        return {k: f[k] for k in f.files}
+
+
+def test_reward_is_velocity_along_direction(rollouts):
+    r = {k: v[:3] for k, v in rollouts.items() if v.ndim}  # random actions, 3 envs x T steps
+    fd = np.einsum('etk,etk->et', r['xy1'] - r['xy0'], r['dir']) / 0.1
+    np.testing.assert_allclose(r['reward'], fd, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(r['obs'][..., -2:], r['next_dir'])
+    np.testing.assert_allclose(r['obs'][..., :-2], np.concatenate([r['qpos'][..., 2:], r['qvel']], -1))
+    assert np.isfinite(r['obs']).all() and not r['terminated'].any()
+    d = r['dir']  # a new direction every EVERY steps, the same one in between
+    assert np.allclose(d[:, 0], d[:, EVERY - 1]) and np.allclose(d[:, EVERY], d[:, -1])
+    assert not np.allclose(d[:, EVERY - 1], d[:, EVERY])
+    assert np.allclose(np.linalg.norm(d, axis=-1), 1.0, atol=1e-5)
+
+
+def test_unhealthy_ant_resets(rollouts):
+    r = {k: v[3:6] for k, v in rollouts.items() if v.ndim}  # started upside down
+    assert r['terminated'][:, 0].all() and (r['t'][:, 0] == 0).all()
+    np.testing.assert_allclose(r['qpos'][:, 0, 2], rollouts['qpos0_z'], atol=0.11)
+    assert (r['t'][:, -1] == T - 1).all()  # then healthy again (zero actions) until the end
+
+
+def test_shipped_expert_walks_along_the_direction(rollouts):
+    if not rollouts['shipped']:
+        pytest.skip(f'{expert.ASSET_PATH} is not trained yet (python -m mjx_gcrl.expert on a GPU)')
+    r = {k: v[6:] for k, v in rollouts.items() if v.ndim}  # the expert, deterministic
+    assert not r['terminated'].any(), 'the expert fell over'
+    along = np.einsum('etk,etk->et', r['xy1'] - r['xy0'], r['dir'])
+    assert (along.sum(1) > 0).all(), along.sum(1)   # displacement along the commanded directions
+    assert along.sum(1).mean() / (T * 0.1) > 0.2     # m/s
+
+
+def test_expert_file_round_trip(tmp_path):
+    net = ppo.TanhGaussianPolicy((16,), expert.ACT_DIM)
+    params = net.init(jax.random.PRNGKey(0), jnp.zeros((1, expert.OBS_DIM)))['params']
+    norm = ppo.Normalizer.create(expert.OBS_DIM).update(jax.random.normal(jax.random.PRNGKey(1), (10, expert.OBS_DIM)))
+    path = str(tmp_path / 'e.npz')
+    expert.save_expert(path, params, norm, dict(policy_hidden=[16], min_std=1e-3, normalize_obs=True))
+    policy = expert.load_expert(path)
+    x = jax.random.normal(jax.random.PRNGKey(2), (5, expert.OBS_DIM))
+    want = jnp.tanh(net.apply({'params': params}, norm.apply(x))[0])
+    np.testing.assert_allclose(jax.jit(policy)(x[:, :-2], x[:, -2:]), want, rtol=1e-5, atol=1e-6)
+    assert os.listdir(tmp_path) == ['e.npz']
+    with pytest.raises(FileNotFoundError, match='python -m mjx_gcrl.expert'):
+        expert.load_expert(str(tmp_path / 'missing.npz'))
+
+
+def test_cli_help_lists_every_field(capsys):
+    with pytest.raises(SystemExit):
+        expert.main(['--help'])
+    text = capsys.readouterr().out
+    for f in ('--out', '--time-budget-s', '--env.direction-every', '--ppo.num-envs', '--ppo.entropy-coef'):
+        assert f in text
+
+
+def test_train_writes_atomically_and_resumes(tmp_path):
+    # env_steps=0: no PPO iteration runs (nothing to compile but the resets); the writing,
+    # the card and the resume path are what is checked here.
+    cfg = expert.ExpertTrainConfig(out=str(tmp_path), env_steps=0,
+                                   ppo=ppo.PPOConfig(num_envs=2, unroll_length=2, num_minibatches=1,
+                                                     policy_hidden=(8,), value_hidden=(8,)))
+    logs = []
+    expert.train(cfg, log=logs.append)
+    assert sorted(os.listdir(tmp_path)) == ['ant_expert.npz', 'ppo_state.msgpack']
+    card = expert.load_expert_file(str(tmp_path / 'ant_expert.npz'))[3]
+    assert card['policy_hidden'] == [8] and card['env']['direction_every'] == 100 and card['env_steps'] == 0
+    expert.train(cfg, log=logs.append)
+    assert any(s.startswith('resumed from') for s in logs)
