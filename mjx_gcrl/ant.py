@@ -103,11 +103,13 @@ def add_ant(spec: mujoco.MjSpec) -> mujoco.MjsBody:
     return torso
 
 
-def build_ant_spec(maze: Maze | None = None, walls: str = 'local', integrator: str = 'rk4') -> mujoco.MjSpec:
+def build_ant_spec(maze: Maze | None = None, walls: str = 'local', integrator: str = 'rk4',
+                   max_contacts: int | None = None) -> mujoco.MjSpec:
     """OGBench's ant maze as an MjSpec: the ant, the floor and the maze's walls in the
     given form (maze=None: the ant on an open floor, no walls). Options are OGBench's
     (dt 0.02, RK4, Newton, 100 iterations, 50 line-search iterations, pyramidal cones);
-    `spec.compile()` gives the MjModel."""
+    `spec.compile()` gives the MjModel. max_contacts: MJX keeps that many contacts, the
+    deepest (the "max_contact_points" numeric; the C engine ignores it)."""
     spec = mujoco.MjSpec()
     spec.compiler.degree = True
     spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_TRUE
@@ -117,6 +119,8 @@ def build_ant_spec(maze: Maze | None = None, walls: str = 'local', integrator: s
     add_ant(spec)
     if maze is not None:
         add_walls(spec, maze, walls, **CONTACT)
+    if max_contacts:
+        spec.add_numeric(name='max_contact_points', data=[float(max_contacts)])
     return spec
 
 
@@ -129,8 +133,16 @@ class AntMazeEnv(MazeEnv):
     act_dim = 8
     success_radius = 0.5
     num_random_reset_steps = 5
-    mjx_solver_iterations = None  # the model's own (OGBench's 100 / 50) until measured for the ant
-    mjx_ls_iterations = None
+    # MJX budget (the C-engine model keeps OGBench's 100 / 50 and every contact). Measured
+    # against the C engine from 16 near-wall states over 20 steps (bench/bench_ant.py, CPU):
+    # 6+ Newton iterations give the same states as 100 / 50 (median error 3.2e-5), 5 leave
+    # one state off by 1.1, 4 / 8 all of them (median 0.22); 4 line-search steps are enough.
+    # At most 10 contacts were ever active in 18000 substeps of wall pushes and falls, so
+    # keeping the 32 deepest of the 225 ('local') changes nothing (median 3.1e-5) and cuts
+    # the constraint rows 7x. 8 / 4 with 32 contacts: 18x OGBench's budget's speed on CPU.
+    mjx_solver_iterations = 8
+    mjx_ls_iterations = 4
+    mjx_max_contacts = 32
 
     def __init__(self, cfg: EnvConfig = EnvConfig(body='ant'), maze: Maze | None = None):
         if cfg.body != 'ant':
@@ -138,7 +150,8 @@ class AntMazeEnv(MazeEnv):
         super().__init__(cfg, maze)
 
     def build_model(self) -> mujoco.MjModel:
-        return build_ant_spec(self.maze, self.cfg.walls, self.cfg.integrator).compile()
+        k = self.cfg.max_contacts if self.cfg.max_contacts is not None else self.mjx_max_contacts
+        return build_ant_spec(self.maze, self.cfg.walls, self.cfg.integrator, max_contacts=k).compile()
 
     def get_obs(self, data):
         return jnp.concatenate([data.qpos, data.qvel])

@@ -62,6 +62,9 @@ class EnvConfig:
     ls_iterations: int | None = None
     """Line-search iterations per solver iteration in MJX (None: the body's
     `mjx_ls_iterations`; OGBench's XML has 50)."""
+    max_contacts: int | None = None
+    """Contacts MJX keeps per env, the deepest first (MJX's max_contact_points; ant only).
+    None: the body's `mjx_max_contacts`; 0: all of them."""
 
 
 @struct.dataclass
@@ -189,6 +192,8 @@ class MazeEnv:
     def __init__(self, cfg: EnvConfig = EnvConfig(), maze: Maze | None = None):
         self.cfg = cfg
         self.maze = maze if maze is not None else mazes.load_maze(cfg.maze)
+        if cfg.max_contacts and cfg.body == 'point':
+            raise ValueError('max_contacts applies to the ant (the point has one contact per wall box)')
         self.mj_model = self.build_model()
         iterations = cfg.solver_iterations if cfg.solver_iterations is not None else self.mjx_solver_iterations
         ls_iterations = cfg.ls_iterations if cfg.ls_iterations is not None else self.mjx_ls_iterations
@@ -280,6 +285,14 @@ class MazeEnv:
         goal_obs = self.get_obs(self.set_xy(data, goal_xy))
         data = self.set_xy(self._init_data(k_init), init_xy)
         return State(data=data, obs=self.get_obs(data), goal_xy=goal_xy, goal_obs=goal_obs, key=k_state,
+                     t=jnp.zeros((), jnp.int32), success=jnp.zeros((), bool), done=jnp.zeros((), bool))
+
+    def state_at(self, key, qpos, qvel, goal_xy) -> State:
+        """An episode's first State at a given physical state (no reset procedure, no goal
+        observation): for checks against another engine from the same state."""
+        data = mjx.make_data(self.model).replace(qpos=qpos, qvel=qvel)
+        obs = self.get_obs(data)
+        return State(data=data, obs=obs, goal_xy=goal_xy, goal_obs=jnp.zeros_like(obs), key=key,
                      t=jnp.zeros((), jnp.int32), success=jnp.zeros((), bool), done=jnp.zeros((), bool))
 
     def reset(self, key, task) -> State:

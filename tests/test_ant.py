@@ -12,7 +12,7 @@ import pytest
 from mujoco import mjx
 
 from mjx_gcrl import ant, mazes, physics
-from mjx_gcrl.env import EnvConfig, State, make_env
+from mjx_gcrl.env import EnvConfig, make_env
 
 WALLS = ('cells', 'local', 'near')
 
@@ -54,7 +54,8 @@ def test_model_matches_ogbench_field_by_field():
 def test_only_ant_pairs_are_collision_candidates(walls):
     """As in OGBench the ant's geoms pair only with the floor and the walls (13 x (1 + walls)),
     never with each other; walls never pair with the floor or each other. MJX's contact
-    slots: 225 for 'local', 100 for 'near', whatever the maze."""
+    slots: 225 for 'local', 100 for 'near', whatever the maze; AntMazeEnv keeps the 32
+    deepest."""
     maze = mazes.load_maze('medium')
     m = ant.build_ant_spec(maze, walls).compile()
     body = {m.geom(g).id for g in ant.ANT_GEOMS}
@@ -67,6 +68,8 @@ def test_only_ant_pairs_are_collision_candidates(walls):
     assert n_walls == {'cells': int(maze.grid.sum()), 'local': 8, 'near': 3}[walls]
     if walls != 'cells':
         assert len(mjx.make_data(mjx.put_model(m))._impl.contact.dist) == {'local': 225, 'near': 100}[walls]
+    env = make_env(EnvConfig(body='ant', maze='medium', walls=walls))
+    assert len(mjx.make_data(env.model)._impl.contact.dist) == 32  # the deepest 32 (AntMazeEnv)
 
 
 @pytest.mark.parametrize('name', ['medium', 'large', 'giant', 'teleport', 'tiny'])
@@ -274,9 +277,7 @@ def test_step_matches_c_engine_and_no_nan(tiny_env):
     wall_geom = jnp.asarray(env.mj_model.geom_conaffinity == 2)
 
     def one(q, v, g, a, key):
-        d = env._init_data(key).replace(qpos=q, qvel=v, qacc_warmstart=jnp.zeros_like(v))
-        s0 = State(data=d, obs=env.get_obs(d), goal_xy=g, goal_obs=jnp.zeros(29), key=key,
-                   t=jnp.zeros((), jnp.int32), success=jnp.zeros((), bool), done=jnp.zeros((), bool))
+        s0 = env.state_at(key, q, v, g)
 
         def body(s, u):
             s = env.step(s, u)
@@ -305,7 +306,7 @@ def test_step_matches_c_engine_and_no_nan(tiny_env):
     assert c_touch.mean() > 0.1, 'the test states must touch walls'  # measured 0.17
     assert (touch == c_touch).mean() >= 0.99  # measured: every step
     errs = np.sort(errs)
-    assert errs[-2] < 1e-3 and np.median(errs) < 1e-4, errs  # measured max 1.9e-4, median 2.5e-5
+    assert errs[-2] < 1e-3 and np.median(errs) < 1e-4, errs  # measured max 1.7e-4, median 2.5e-5
 
 
 def test_teleport_moves_the_torso_only():
