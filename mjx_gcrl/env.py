@@ -81,6 +81,12 @@ class State:
     done: jax.Array      # succeeded at some step so far (evaluation ends episodes there)
 
 
+def _local_device():
+    # MJX places models and data on jax.devices()[0] by default, which another host's
+    # process cannot address in a multi-host run; this process's first device always can.
+    return jax.local_devices()[0]
+
+
 def env_name(body: str, maze: str) -> str:
     return f'{body}maze-{maze}'
 
@@ -201,9 +207,9 @@ class MazeEnv:
             self.mj_model.opt.iterations = iterations
         if ls_iterations is not None:
             self.mj_model.opt.ls_iterations = ls_iterations
-        self.model = mjx.put_model(self.mj_model)
+        self.model = mjx.put_model(self.mj_model, device=_local_device())
         self.tables = mazes.tables(self.maze)
-        self.obs_dim = int(jax.eval_shape(self.get_obs, mjx.make_data(self.model)).shape[0])
+        self.obs_dim = int(jax.eval_shape(self.get_obs, mjx.make_data(self.model, device=_local_device())).shape[0])
         self.task_init = jnp.asarray(self.maze.ij_to_xy(self.maze.tasks[:, 0]), jnp.float32)
         self.task_goal = jnp.asarray(self.maze.ij_to_xy(self.maze.tasks[:, 1]), jnp.float32)
         self.num_tasks = len(self.maze.tasks)
@@ -232,7 +238,7 @@ class MazeEnv:
     def _init_data(self, key):
         """OGBench's reset_model: qpos0 + U(-0.1, 0.1), qvel = 0.1 N(0, 1)."""
         k1, k2 = jax.random.split(key)
-        d = mjx.make_data(self.model)
+        d = mjx.make_data(self.model, device=_local_device())
         qpos = jnp.asarray(self.mj_model.qpos0) + jax.random.uniform(k1, (self.mj_model.nq,), minval=-0.1, maxval=0.1)
         qvel = 0.1 * jax.random.normal(k2, (self.mj_model.nv,))
         return d.replace(qpos=qpos, qvel=qvel)
@@ -290,7 +296,7 @@ class MazeEnv:
     def state_at(self, key, qpos, qvel, goal_xy) -> State:
         """An episode's first State at a given physical state (no reset procedure, no goal
         observation): for checks against another engine from the same state."""
-        data = mjx.make_data(self.model).replace(qpos=qpos, qvel=qvel)
+        data = mjx.make_data(self.model, device=_local_device()).replace(qpos=qpos, qvel=qvel)
         obs = self.get_obs(data)
         return State(data=data, obs=obs, goal_xy=goal_xy, goal_obs=jnp.zeros_like(obs), key=key,
                      t=jnp.zeros((), jnp.int32), success=jnp.zeros((), bool), done=jnp.zeros((), bool))

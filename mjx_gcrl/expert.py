@@ -121,9 +121,9 @@ class DirectionEnv:
             self.mj_model.opt.iterations = cfg.solver_iterations
         if cfg.ls_iterations is not None:
             self.mj_model.opt.ls_iterations = cfg.ls_iterations
-        self.model = mjx.put_model(self.mj_model)
+        self.model = mjx.put_model(self.mj_model, device=jax.local_devices()[0])
         self.dt = float(self.mj_model.opt.timestep) * self.frame_skip
-        self._data0 = mjx.make_data(self.model)
+        self._data0 = mjx.make_data(self.model, device=jax.local_devices()[0])
         self._qpos0 = jnp.asarray(self.mj_model.qpos0, jnp.float32)
 
     def get_obs(self, data, direction):
