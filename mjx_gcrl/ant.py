@@ -110,7 +110,7 @@ def build_ant_spec(maze: Maze | None = None, walls: str = 'local', integrator: s
     (dt 0.02, RK4, Newton, 100 iterations, 50 line-search iterations, pyramidal cones);
     `spec.compile()` gives the MjModel. max_contacts: MJX keeps that many contacts, the
     deepest (the "max_contact_points" numeric; the C engine ignores it)."""
-    spec = mujoco.MjSpec()
+    spec = physics.mark(mujoco.MjSpec())  # MJX: the C engine's contact rules (physics.py)
     spec.compiler.degree = True
     spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_TRUE
     spec.option.timestep = 0.02

@@ -14,8 +14,9 @@ checks them against the C engine:
   generic convex routines, which give no contact inside the margin (only penetration)
   and other contact points; see `_sphere_box` and `_capsule_box`.
 
-`install()` registers the colliders in MJX's collision table (a process-wide change: it
-makes every MJX model in the process follow the C engine for these pairs).
+`install()` registers the colliders in MJX's collision table, scoped to models that carry
+the numeric `MARKER` (`mark(spec)`; the ant's builder does): every other model keeps MJX's
+own routines, whatever was imported before it was traced.
 """
 
 from __future__ import annotations
@@ -270,12 +271,37 @@ def _capsule_box(cap, box):
     return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *out)
 
 
+MARKER = 'mjx_gcrl_c_contacts'
+
+
+def mark(spec):
+    """Ask for the C engine's contact rules in MJX for the model of this MjSpec (a numeric
+    field; the C engine ignores it)."""
+    spec.add_numeric(name=MARKER, data=[1.0])
+    return spec
+
+
+def _scoped(ours, theirs):
+    if ours.ncon != theirs.ncon:  # MJX sizes the contact arrays from ncon before it traces
+        raise RuntimeError(f'collider {ours} gives {ours.ncon} contacts, MJX\'s {theirs.ncon}')
+
+    def collide(m, d, key, geom):
+        fn = ours if collision_driver._numeric(m, MARKER) > 0 else theirs  # static: read at trace time
+        return fn(m, d, key, geom)
+
+    collide.ncon = ours.ncon
+    collide.ours, collide.theirs = ours, theirs
+    return collide
+
+
 def install():
-    """Register the C-engine colliders in MJX's collision table (idempotent)."""
+    """Register the C-engine colliders for marked models in MJX's collision table (idempotent)."""
     table = collision_driver._COLLISION_FUNC
-    table[(GeomType.PLANE, GeomType.CAPSULE)] = _plane_capsule
-    table[(GeomType.SPHERE, GeomType.BOX)] = _sphere_box
-    table[(GeomType.CAPSULE, GeomType.BOX)] = _capsule_box
+    for types, ours in (((GeomType.PLANE, GeomType.CAPSULE), _plane_capsule),
+                        ((GeomType.SPHERE, GeomType.BOX), _sphere_box),
+                        ((GeomType.CAPSULE, GeomType.BOX), _capsule_box)):
+        theirs = getattr(table[types], 'theirs', table[types])
+        table[types] = _scoped(ours, theirs)
 
 
 install()

@@ -128,10 +128,11 @@ def test_c_engine_matches_ogbench(name):
 def test_c_contact_rules_match_the_c_engine():
     """physics.py's capsule-box, sphere-box and plane-capsule contacts (float64) against
     the C engine on random poses around a wall box: same contacts, positions, depths and
-    frames (plane-capsule with steep capsules, where MJX's own frame differs)."""
+    frames (plane-capsule with steep capsules, where MJX's own frame differs), for models
+    marked with physics.mark (the ant's)."""
     jax.config.update('jax_enable_x64', True)
     try:
-        spec = mujoco.MjSpec()
+        spec = physics.mark(mujoco.MjSpec())
         spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_PLANE, size=[5, 5, 0.1]).margin = 0.01
         spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[2, 2, 1], pos=[0, 0, 1]).margin = 0.01
         for typ in (mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_SPHERE):
@@ -142,6 +143,10 @@ def test_c_contact_rules_match_the_c_engine():
         m = spec.compile()
         mx = mjx.put_model(m)
         collide = jax.jit(jax.vmap(lambda q: mjx.collision(mx, mjx.kinematics(mx, mjx.make_data(mx).replace(qpos=q)))))
+        # only marked models get these rules: the point maze keeps MJX's own
+        from mujoco.mjx._src.collision_driver import _numeric
+        assert _numeric(mx, physics.MARKER) == 1
+        assert _numeric(mjx.put_model(mujoco.MjModel.from_xml_string('<mujoco/>')), physics.MARKER) == -1
         rng = np.random.default_rng(0)
         n = 400
         qpos = np.zeros((n, 14))
