@@ -48,13 +48,15 @@ from mjx_gcrl.networks import MLP, default_init
 
 @dataclasses.dataclass(frozen=True)
 class PPOConfig:
-    """PPO hyperparameters (defaults: Brax's PPO settings for its MJX ant, rescaled to our 10 Hz env)."""
+    """PPO hyperparameters. Defaults are sized for one GPU, with Brax's MJX-ant settings where
+    they carry over (lr, discount, lambda, clip, entropy, 4 epochs, minibatches of 10,240:
+    32 gradient steps per 81,920 env steps, Brax's 128 per 327,680)."""
 
-    num_envs: int = 4096
+    num_envs: int = 8192
     """Parallel environments."""
-    unroll_length: int = 20
+    unroll_length: int = 10
     """Env steps per environment per iteration (a batch is num_envs * unroll_length transitions)."""
-    num_minibatches: int = 32
+    num_minibatches: int = 8
     """Minibatches per epoch over the iteration's batch."""
     update_epochs: int = 4
     """Passes over the batch per iteration."""
