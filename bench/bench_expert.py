@@ -2,7 +2,7 @@
 direction (m/s) over N envs x 1000 steps, a new direction every 100 steps, with the
 dataset recipes' action noise (0.2 navigate/stitch, 1.0 explore) and two baselines (zero
 and uniformly random actions) measured in the same run; under the physics the expert was
-trained with and under the ant model's own solver settings (the maze env's default).
+trained with (the maze ant's MJX solver budget) and under the model's own 100 / 50 iterations.
 
   python bench/bench_expert.py [--envs 1024] [--steps 1000] [--expert PATH] [--physics train model]
 """
@@ -51,7 +51,7 @@ def main():
     p.add_argument('--steps', type=int, default=1000)
     p.add_argument('--expert', default=None, help='expert .npz (default: the shipped one)')
     p.add_argument('--physics', nargs='+', default=['train', 'model'], choices=['train', 'model'],
-                   help="train: the solver settings the expert was trained with; model: the ant model's own")
+                   help="train: the solver budget the expert was trained with; model: the model's own 100 / 50")
     p.add_argument('--policies', nargs='+', default=list(POLICIES), choices=list(POLICIES))
     a = p.parse_args()
     policy = expert.load_expert(a.expert)
@@ -61,7 +61,11 @@ def main():
     keys = jax.random.split(jax.random.PRNGKey(0), a.envs)
     rows = []
     for physics in a.physics:
-        cfg = trained if physics == 'train' else dataclasses.replace(trained, solver_iterations=None, ls_iterations=None)
+        solver = card.get('solver', {})
+        cfg = dataclasses.replace(trained, solver_iterations=solver.get('iterations'),
+                                  ls_iterations=solver.get('ls_iterations'))
+        if physics == 'model':
+            cfg = dataclasses.replace(cfg, solver_iterations=100, ls_iterations=50)
         env = expert.DirectionEnv(cfg)
         label = f'{physics} ({env.mj_model.opt.iterations}/{env.mj_model.opt.ls_iterations} iterations)'
         run = make_run(env, policy, a.steps)

@@ -70,13 +70,11 @@ class DirectionEnvConfig:
     """Also terminate when the torso is upside down (its z axis points down)."""
     random_heading: bool = True
     """Start each episode with a uniformly random yaw (else OGBench's fixed heading)."""
-    solver_iterations: Optional[int] = 4
-    """Newton iterations of the constraint solver (None: the ant model's 100 / 50). 4 / 8 ran
-    3.9x faster than 100 / 50 in MJX on a CPU; on the C engine it moves a 50-step random-action
-    trajectory by ~0.05 (10 / 20 gives the same trajectory as 100 / 50). bench/bench_expert.py
-    measures the expert under both."""
-    ls_iterations: Optional[int] = 8
-    """Line-search iterations per Newton iteration (None: the ant model's 50)."""
+    solver_iterations: Optional[int] = None
+    """Newton iterations of the constraint solver (None: the maze ant's budget,
+    `AntMazeEnv.mjx_solver_iterations`, so the expert learns the physics it collects data in)."""
+    ls_iterations: Optional[int] = None
+    """Line-search iterations per Newton iteration (None: `AntMazeEnv.mjx_ls_iterations`)."""
 
 
 @struct.dataclass
@@ -117,10 +115,12 @@ class DirectionEnv:
 
         self.cfg = cfg
         self.mj_model = build_ant_spec(maze=None, max_contacts=AntMazeEnv.mjx_max_contacts).compile()
-        if cfg.solver_iterations is not None:
-            self.mj_model.opt.iterations = cfg.solver_iterations
-        if cfg.ls_iterations is not None:
-            self.mj_model.opt.ls_iterations = cfg.ls_iterations
+        # The maze ant's MJX budget unless told otherwise (None there: the model's 100 / 50).
+        for field, attr, default in (('solver_iterations', 'iterations', AntMazeEnv.mjx_solver_iterations),
+                                     ('ls_iterations', 'ls_iterations', AntMazeEnv.mjx_ls_iterations)):
+            value = getattr(cfg, field) if getattr(cfg, field) is not None else default
+            if value is not None:
+                setattr(self.mj_model.opt, attr, value)
         self.model = mjx.put_model(self.mj_model, device=jax.local_devices()[0])
         self.dt = float(self.mj_model.opt.timestep) * self.frame_skip
         self._data0 = mjx.make_data(self.model, device=jax.local_devices()[0])
