@@ -87,6 +87,20 @@ def _local_device():
     return jax.local_devices()[0]
 
 
+def put_mjx_model(mj_model: mujoco.MjModel, iterations: int | None, ls_iterations: int | None) -> mjx.Model:
+    """Set the MJX solver budget on `mj_model` (None keeps the model's own) and put it on
+    this process's first device."""
+    if iterations is not None:
+        mj_model.opt.iterations = iterations
+    if ls_iterations is not None:
+        mj_model.opt.ls_iterations = ls_iterations
+    return mjx.put_model(mj_model, device=_local_device())
+
+
+def make_mjx_data(model: mjx.Model) -> mjx.Data:
+    return mjx.make_data(model, device=_local_device())
+
+
 def env_name(body: str, maze: str) -> str:
     return f'{body}maze-{maze}'
 
@@ -201,15 +215,12 @@ class MazeEnv:
         if cfg.max_contacts and cfg.body == 'point':
             raise ValueError('max_contacts applies to the ant (the point has one contact per wall box)')
         self.mj_model = self.build_model()
-        iterations = cfg.solver_iterations if cfg.solver_iterations is not None else self.mjx_solver_iterations
-        ls_iterations = cfg.ls_iterations if cfg.ls_iterations is not None else self.mjx_ls_iterations
-        if iterations is not None:
-            self.mj_model.opt.iterations = iterations
-        if ls_iterations is not None:
-            self.mj_model.opt.ls_iterations = ls_iterations
-        self.model = mjx.put_model(self.mj_model, device=_local_device())
+        self.model = put_mjx_model(
+            self.mj_model,
+            cfg.solver_iterations if cfg.solver_iterations is not None else self.mjx_solver_iterations,
+            cfg.ls_iterations if cfg.ls_iterations is not None else self.mjx_ls_iterations)
         self.tables = mazes.tables(self.maze)
-        self.obs_dim = int(jax.eval_shape(self.get_obs, mjx.make_data(self.model, device=_local_device())).shape[0])
+        self.obs_dim = int(jax.eval_shape(self.get_obs, make_mjx_data(self.model)).shape[0])
         self.task_init = jnp.asarray(self.maze.ij_to_xy(self.maze.tasks[:, 0]), jnp.float32)
         self.task_goal = jnp.asarray(self.maze.ij_to_xy(self.maze.tasks[:, 1]), jnp.float32)
         self.num_tasks = len(self.maze.tasks)
@@ -238,7 +249,7 @@ class MazeEnv:
     def _init_data(self, key):
         """OGBench's reset_model: qpos0 + U(-0.1, 0.1), qvel = 0.1 N(0, 1)."""
         k1, k2 = jax.random.split(key)
-        d = mjx.make_data(self.model, device=_local_device())
+        d = make_mjx_data(self.model)
         qpos = jnp.asarray(self.mj_model.qpos0) + jax.random.uniform(k1, (self.mj_model.nq,), minval=-0.1, maxval=0.1)
         qvel = 0.1 * jax.random.normal(k2, (self.mj_model.nv,))
         return d.replace(qpos=qpos, qvel=qvel)
@@ -296,7 +307,7 @@ class MazeEnv:
     def state_at(self, key, qpos, qvel, goal_xy) -> State:
         """An episode's first State at a given physical state (no reset procedure, no goal
         observation): for checks against another engine from the same state."""
-        data = mjx.make_data(self.model, device=_local_device()).replace(qpos=qpos, qvel=qvel)
+        data = make_mjx_data(self.model).replace(qpos=qpos, qvel=qvel)
         obs = self.get_obs(data)
         return State(data=data, obs=obs, goal_xy=goal_xy, goal_obs=jnp.zeros_like(obs), key=key,
                      t=jnp.zeros((), jnp.int32), success=jnp.zeros((), bool), done=jnp.zeros((), bool))

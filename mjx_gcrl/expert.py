@@ -112,18 +112,17 @@ class DirectionEnv:
 
     def __init__(self, cfg: DirectionEnvConfig = DirectionEnvConfig()):
         from mjx_gcrl.ant import AntMazeEnv, build_ant_spec
+        from mjx_gcrl.env import make_mjx_data, put_mjx_model
 
         self.cfg = cfg
         self.mj_model = build_ant_spec(maze=None, max_contacts=AntMazeEnv.mjx_max_contacts).compile()
         # The maze ant's MJX budget unless told otherwise (None there: the model's 100 / 50).
-        for field, attr, default in (('solver_iterations', 'iterations', AntMazeEnv.mjx_solver_iterations),
-                                     ('ls_iterations', 'ls_iterations', AntMazeEnv.mjx_ls_iterations)):
-            value = getattr(cfg, field) if getattr(cfg, field) is not None else default
-            if value is not None:
-                setattr(self.mj_model.opt, attr, value)
-        self.model = mjx.put_model(self.mj_model, device=jax.local_devices()[0])
+        self.model = put_mjx_model(
+            self.mj_model,
+            cfg.solver_iterations if cfg.solver_iterations is not None else AntMazeEnv.mjx_solver_iterations,
+            cfg.ls_iterations if cfg.ls_iterations is not None else AntMazeEnv.mjx_ls_iterations)
         self.dt = float(self.mj_model.opt.timestep) * self.frame_skip
-        self._data0 = mjx.make_data(self.model, device=jax.local_devices()[0])
+        self._data0 = make_mjx_data(self.model)
         self._qpos0 = jnp.asarray(self.mj_model.qpos0, jnp.float32)
 
     def get_obs(self, data, direction):
