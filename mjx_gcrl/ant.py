@@ -159,6 +159,13 @@ class AntMazeEnv(MazeEnv):
     def mjx_step(self, data):
         return physics.step(self.model, data)
 
+    def expert_action(self, obs, direction):
+        """The trained direction-following expert (mjx_gcrl/assets/ant_expert.npz, or the file
+        MJX_GCRL_ANT_EXPERT names): it sees the observation without xy and the direction."""
+        from mjx_gcrl import expert  # expert.py builds on this module
+
+        return expert.cached_expert()(obs[..., 2:], direction)
+
     def physics(self, data, action):
         """ctrl = action, then frame_skip physics steps (walls placed from the torso's cell)."""
         data = self._place_walls(data)

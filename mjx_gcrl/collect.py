@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_gcrl import mazes, sharding
-from mjx_gcrl.env import EnvConfig, MazeEnv
+from mjx_gcrl.env import EnvConfig, MazeEnv, make_env
 
 DATASETS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'datasets')
 KINDS = ('navigate', 'stitch', 'explore')
@@ -30,7 +30,7 @@ class Recipe:
     """How a dataset is generated (one card per dataset)."""
 
     body: str = 'point'
-    """Agent body: 'point'."""
+    """Agent body: 'point' or 'ant' (the ant's expert: mjx_gcrl/assets/ant_expert.npz)."""
     maze: str = 'medium'
     """Layout name (envs/<maze>.txt)."""
     kind: Literal['navigate', 'stitch', 'explore'] = 'navigate'
@@ -96,12 +96,6 @@ def _goal_cell(key, recipe: Recipe, t: mazes.MazeTables, start_cell):
     return jax.random.categorical(key, jnp.where(t.vertex, 0.0, -jnp.inf))
 
 
-def expert_action(env: MazeEnv, obs, direction):
-    """Direction-following controller. The point mass moves along the commanded direction."""
-    del env, obs
-    return direction
-
-
 def make_collect_episodes(env: MazeEnv, recipe: Recipe):
     """Returns episodes(keys [E]) -> dict of [E, T, ...] arrays; pure, jittable."""
     recipe.check()
@@ -125,7 +119,7 @@ def make_collect_episodes(env: MazeEnv, recipe: Recipe):
             else:
                 sub = mazes.oracle_subgoal(t, xy, goal_cell)
                 direction = (sub - xy) / (jnp.linalg.norm(sub - xy) + 1e-6)
-            action = expert_action(env, state.obs, direction)
+            action = env.expert_action(state.obs, direction)
             action = jnp.clip(action + recipe.noise * jax.random.normal(k_act, action.shape), -1.0, 1.0)
             rec = dict(observations=state.obs, actions=action, qpos=state.data.qpos, qvel=state.data.qvel)
             state = env.step(state, action)
@@ -162,7 +156,7 @@ def collect(recipe: Recipe, env: MazeEnv | None = None, num_episodes: int | None
     (train, val): the validation episodes (seeded with seed + 1) run in the same compiled
     call, so generating both costs one compilation. The episodes are split over `mesh`
     (default: every visible device)."""
-    env = env or MazeEnv(EnvConfig(body=recipe.body, maze=recipe.maze))
+    env = env or make_env(EnvConfig(body=recipe.body, maze=recipe.maze))
     mesh = sharding.make_mesh() if mesh is None else mesh
     n = recipe.num_episodes if num_episodes is None else num_episodes
     seed = recipe.seed if seed is None else seed
@@ -203,7 +197,7 @@ def write_dataset(name: str, out_dir: str = DATASETS_DIR, num_episodes: int | No
     recipe = recipe or load_recipe(name)
     n = recipe.num_episodes if num_episodes is None else num_episodes
     seed = recipe.seed if seed is None else seed
-    env = MazeEnv(EnvConfig(body=recipe.body, maze=recipe.maze))
+    env = make_env(EnvConfig(body=recipe.body, maze=recipe.maze))
     stem = file_stem(name)
     card = dict(name=stem, recipe=dataclasses.asdict(recipe), num_episodes=n, seed=seed, val_seed=seed + 1,
                 files={})

@@ -265,11 +265,20 @@ class MazeEnv:
         return mjx.step(self.model, data)
 
     def _substeps(self, data):
-        if self.cfg.unroll_substeps:
-            for _ in range(self.frame_skip):
-                data = self.mjx_step(data)
-            return data
-        return jax.lax.fori_loop(0, self.frame_skip, lambda _, d: self.mjx_step(d), data)
+        # Full float32 matmuls: GPUs otherwise run float32 dots as TF32 (10-bit mantissa),
+        # which puts the ant 0.28 (median) off the C engine after 20 steps on an H100.
+        with jax.default_matmul_precision('highest'):
+            if self.cfg.unroll_substeps:
+                for _ in range(self.frame_skip):
+                    data = self.mjx_step(data)
+                return data
+            return jax.lax.fori_loop(0, self.frame_skip, lambda _, d: self.mjx_step(d), data)
+
+    def expert_action(self, obs, direction):
+        """The dataset expert's action for a commanded unit xy direction (before noise).
+        The point mass moves along the direction itself."""
+        del obs
+        return direction
 
     def physics(self, data, action):
         """OGBench's point step rule: qpos += 0.2 a, qvel = 0, then frame_skip physics steps."""

@@ -57,7 +57,8 @@ def _bcast(mask, x):
 
 
 def oracle_policy(env: MazeEnv):
-    """The BFS oracle (for checks): heads to the subgoal cell of the goal's cell."""
+    """The BFS oracle with the dataset expert: walks toward the subgoal cell of the goal's
+    cell (the goal itself once in its cell); for checks and the expert's success bar."""
     from mjx_gcrl import mazes
 
     def policy(obs, goal_obs, key):
@@ -67,6 +68,6 @@ def oracle_policy(env: MazeEnv):
         here = mazes.cell_of(env.tables, obs[:2]) == goal_cell
         sub = jnp.where(here, goal_obs[:2], sub)
         d = sub - obs[:2]
-        return d / (jnp.linalg.norm(d) + 1e-6)
+        return env.expert_action(obs, d / (jnp.linalg.norm(d) + 1e-6))
 
     return policy

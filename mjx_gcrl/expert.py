@@ -131,7 +131,8 @@ class DirectionEnv:
     def physics(self, data, action):
         """The maze ant's step (ctrl = action, then frame_skip steps of mjx_gcrl.physics)."""
         data = data.replace(ctrl=jnp.clip(action, -1.0, 1.0))
-        return jax.lax.fori_loop(0, self.frame_skip, lambda _, d: physics.step(self.model, d), data)
+        with jax.default_matmul_precision('highest'):  # no TF32 on GPUs (see MazeEnv._substeps)
+            return jax.lax.fori_loop(0, self.frame_skip, lambda _, d: physics.step(self.model, d), data)
 
     def healthy(self, qpos):
         z_ok = (qpos[2] >= self.cfg.min_z) & (qpos[2] <= self.cfg.max_z)
@@ -240,6 +241,18 @@ def load_expert(path: str | None = None) -> Callable:
         return jnp.tanh(net.apply({'params': params}, x)[0])
 
     return policy
+
+
+_LOADED: dict = {}
+
+
+def cached_expert() -> Callable:
+    """`load_expert` of the file $MJX_GCRL_ANT_EXPERT names (default: the shipped one),
+    loaded once per process."""
+    path = os.environ.get('MJX_GCRL_ANT_EXPERT') or ASSET_PATH
+    if path not in _LOADED:
+        _LOADED[path] = load_expert(path)
+    return _LOADED[path]
 
 
 # --- training -----------------------------------------------------------------------------

@@ -23,7 +23,7 @@ from flax import struct
 
 from mjx_gcrl import agents, collect, config, data, eikonal, evaluate, sharding
 from mjx_gcrl.config import TrainConfig
-from mjx_gcrl.env import EnvConfig, MazeEnv
+from mjx_gcrl.env import EnvConfig, make_env
 
 
 @struct.dataclass
@@ -59,7 +59,7 @@ class Trainer:
         self.cfg = config.check(cfg)
         body, maze, _ = config.parse_env_name(cfg.env)
         self.recipe = collect.load_recipe(cfg.env)
-        self.env = MazeEnv(EnvConfig(body=body, maze=maze, **(
+        self.env = make_env(EnvConfig(body=body, maze=maze, **(
             {} if cfg.eval_episode_length is None else dict(episode_length=cfg.eval_episode_length))))
         self.agent_cfg, self.sampler_cfg = config.presets(cfg)
         self.obs_dim = obs_dim or self.env.obs_dim

@@ -71,3 +71,44 @@ def test_every_pointmaze_dataset_has_a_card():
 def test_unknown_dataset_lists_valid_ones():
     with pytest.raises(ValueError, match='available: .*pointmaze-medium-navigate'):
         collect.load_recipe('pointmaze-huge-navigate')
+
+
+def test_every_antmaze_dataset_has_a_card():
+    expected = {'navigate': (1000, 1001, 0.2), 'stitch': (5000, 201, 0.2), 'explore': (10000, 501, 1.0)}
+    for m in ['medium', 'large', 'giant', 'teleport']:
+        for kind in ['navigate', 'stitch', 'explore']:
+            if m == 'giant' and kind == 'explore':
+                with pytest.raises(ValueError, match='unknown dataset'):
+                    collect.load_recipe('antmaze-giant-explore')
+                continue
+            r = collect.load_recipe(f'antmaze-{m}-{kind}-v0')
+            n, t, noise = (500, 2001, 0.2) if (m, kind) == ('giant', 'navigate') else expected[kind]
+            assert (r.body, r.maze, r.kind, r.num_episodes, r.episode_steps, r.noise) == ('ant', m, kind, n, t, noise)
+
+
+def test_tiny_antmaze_dataset_round_trips_and_the_expert_moves(tmp_path):
+    """The ant collector with the shipped expert in the loop (noise 0.2): OGBench's layout and
+    loader, obs = concat(qpos, qvel) of the state before the step, and the expert walks."""
+    import dataclasses
+
+    from mjx_gcrl import expert
+    if not os.path.isfile(expert.ASSET_PATH):
+        pytest.skip('no shipped ant expert')
+    recipe = dataclasses.replace(collect.load_recipe('antmaze-tiny-navigate'), episode_steps=61)
+    card = collect.write_dataset('antmaze-tiny-navigate', str(tmp_path), num_episodes=8, recipe=recipe,
+                                 log=lambda *_: None)
+    stem = os.path.join(str(tmp_path), 'antmaze-tiny-navigate-v0')
+    raw = data.load_npz(stem + '.npz')
+    assert raw['observations'].shape == (8 * 61, 29) and raw['actions'].shape == (8 * 61, 8)
+    assert raw['qpos'].shape == (8 * 61, 15) and raw['qvel'].shape == (8 * 61, 14)
+    np.testing.assert_array_equal(raw['observations'], np.concatenate([raw['qpos'], raw['qvel']], 1))
+    assert np.abs(raw['actions']).max() <= 1.0 and raw['terminals'].sum() == 8
+    assert card['files']['antmaze-tiny-navigate-v0-val.npz']['episodes'] == 1
+    ogbench_utils = pytest.importorskip('ogbench.utils')
+    ds = ogbench_utils.load_dataset(stem + '.npz', add_info=True)
+    assert ds['observations'].shape == (8 * 60, 29) and ds['next_observations'].shape == (8 * 60, 29)
+    xy = raw['observations'][:, :2].reshape(8, 61, 2)
+    z = raw['qpos'][:, 2].reshape(8, 61)
+    path = np.linalg.norm(np.diff(xy, axis=1), axis=2).sum(1)  # metres walked per episode in 60 steps
+    assert np.median(path) > 1.0, path  # zero actions move ~0; the expert walks ~1.5 m/s x 3 s
+    assert (z[:, -1] > 0.25).mean() >= 0.75, z[:, -1]  # upright
