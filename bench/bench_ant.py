@@ -28,14 +28,14 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from bench.common import table, timed
+from bench.common import ogbench_locomaze, table, timed
 from mjx_gcrl import ant, mazes
 from mjx_gcrl.env import EnvConfig, make_env
 
 
 def ogbench_steps_per_s(layout, steps):
     import gymnasium
-    import ogbench  # noqa: F401  (registers the envs)
+    ogbench_locomaze()  # registers the envs (without dm_control)
     env = gymnasium.make(f'antmaze-{layout}-v0', terminate_at_goal=False, max_episode_steps=10**9).unwrapped
     env.reset(seed=0)
     acts = np.random.default_rng(0).uniform(-1, 1, (steps, 8))
@@ -95,7 +95,8 @@ def main():
                 rows.append([layout, 'ogbench CPU env loop (1 core, baseline)', '-', 1, '-', '-', f'{sps:,.0f}', '1.0x',
                              '0 (reference)', '-'])
                 print(rows[-1], flush=True)
-            except ImportError:
+            except (ImportError, OSError) as e:
+                print(f"ogbench baseline unavailable: {e}", flush=True)
                 pass
         rng = np.random.default_rng(0)
         qpos0 = ant.build_ant_spec(None).compile().qpos0
