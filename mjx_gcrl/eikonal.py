@@ -85,6 +85,9 @@ class SpeedGeometry(flax.struct.PyTreeNode):
 def make_geometry(maze, observations, chunk: int = 65536) -> SpeedGeometry:
     """Geometry of `maze` with d_min / d_max over the xy (first two dims) of `observations`."""
     walls = jnp.asarray(maze.walls, jnp.float32)
+    if isinstance(observations, jax.core.Tracer):  # inside a jitted program (make_train)
+        d_min, d_max = _traced_wall_distance_range(walls, observations, chunk)
+        return _geometry(maze, walls, d_min, d_max)
     xy = np.asarray(observations)[..., :2].reshape(-1, 2)
     if len(xy) == 0:
         raise ValueError('make_geometry needs at least one observation')
@@ -93,11 +96,27 @@ def make_geometry(maze, observations, chunk: int = 65536) -> SpeedGeometry:
     for i in range(0, len(xy), chunk):  # bounded memory on million-state datasets
         d = np.asarray(dist(walls, jnp.asarray(xy[i:i + chunk], jnp.float32)))
         d_min, d_max = min(d_min, float(d.min())), max(d_max, float(d.max()))
+    return _geometry(maze, walls, jnp.float32(d_min), jnp.float32(d_max))
+
+
+def _traced_wall_distance_range(walls, observations, chunk):
+    """(min, max) wall distance over the xy of traced observations, chunk by chunk (lax.map)."""
+    xy = observations[..., :2].reshape(-1, 2).astype(jnp.float32)
+    n = xy.shape[0]
+    if n == 0:
+        raise ValueError('make_geometry needs at least one observation')
+    chunk = min(chunk, n)
+    pad = (-n) % chunk
+    xy = jnp.concatenate([xy, jnp.broadcast_to(xy[:1], (pad, 2))]) if pad else xy  # repeats change no min/max
+    d = jax.lax.map(lambda x: wall_distance(walls, x), xy.reshape(-1, chunk, 2))
+    return d.min(), d.max()
+
+
+def _geometry(maze, walls, d_min, d_max) -> SpeedGeometry:
     centres = maze.ij_to_xy(maze.wall_cells_ij())
     half = MAZE_UNIT / 2
     cells = np.concatenate([centres - half, centres + half], -1)
-    return SpeedGeometry(walls=walls, cells=jnp.asarray(cells, jnp.float32),
-                         d_min=jnp.float32(d_min), d_max=jnp.float32(d_max))
+    return SpeedGeometry(walls=walls, cells=jnp.asarray(cells, jnp.float32), d_min=d_min, d_max=d_max)
 
 
 def validate(cfg: EikonalConfig, obs_dim: int, geometry: Optional[SpeedGeometry]) -> None:

@@ -203,3 +203,17 @@ def test_hjb_variant_sign_and_value():
     batch = {**batch, 'next_observations': s + u}
     loss, _ = eikonal_loss(linear, w, batch, cfg)
     np.testing.assert_allclose(loss, (1.1 - 1) ** 2 + (-0.4 - 1) ** 2, rtol=1e-5)
+
+
+def test_geometry_inside_jit_equals_the_eager_one():
+    """make_train builds the geometry inside its program (traced observations, chunked map)."""
+    from mjx_gcrl import mazes as _mazes
+
+    maze = _mazes.load_maze('medium')
+    rng = np.random.default_rng(0)
+    obs = rng.uniform([-2, -2], [22, 22], (1000, 2)).astype(np.float32)
+    eager = eikonal.make_geometry(maze, obs)
+    traced = jax.jit(lambda o: eikonal.make_geometry(maze, o, chunk=300))(jnp.asarray(obs))  # 1000 = 3 x 300 + pad
+    for a, b in zip(jax.tree.leaves(eager), jax.tree.leaves(traced)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6)
+    assert float(traced.d_max) > float(traced.d_min)
