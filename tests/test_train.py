@@ -137,3 +137,26 @@ def test_policy_runs_in_ogbench_own_env():
     states = tr.init(seed_keys(cfg), None)
     ev = _ogbench_eval(cfg, tr, states)
     assert ev['per_task'].shape == (1, 5) and ((ev['per_task'] == 0) | (ev['per_task'] == 1)).all()
+
+
+def test_antmaze_presets_and_trainer_shapes():
+    """OGBench's per-dataset flags on the antmaze cards, and the trainer builds the ant env
+    (29-d observations and goals, 8-d actions) from the dataset name alone."""
+    from mjx_gcrl import config, trainer
+
+    def presets(env, agent='pi-hiql'):
+        return config.presets(TrainConfig(env=env, agent=agent))
+
+    a, s = presets('antmaze-large-navigate')
+    assert a.discount == 0.99 and s.actor_p_trajgoal == 1.0 and s.subgoal_steps == 25
+    a, s = presets('antmaze-giant-navigate')
+    assert a.discount == 0.995 and s.discount == 0.995
+    a, s = presets('antmaze-medium-stitch', 'hiql')
+    assert (s.actor_p_trajgoal, s.actor_p_randomgoal) == (0.5, 0.5) and not a.eikonal.enabled
+    a, s = presets('antmaze-large-explore')
+    assert (s.actor_p_trajgoal, s.actor_p_randomgoal) == (0.0, 1.0)
+    assert (a.low_alpha, a.high_alpha) == (10.0, 10.0) and a.eikonal.enabled
+    tr = trainer.Trainer(TrainConfig(env='antmaze-tiny-navigate', agent='pi-hiql', seeds=1, train_steps=10,
+                                     eval_interval=10, log_interval=10, eval_episodes=1, batch_size=8))
+    assert (tr.obs_dim, tr.act_dim) == (29, 8) and tr.env.success_radius == 0.5
+    assert tr.recipe.body == 'ant' and tr.recipe.noise == 0.2
