@@ -3,6 +3,7 @@
 # On the device machine (after the wheel install line of ../shared/device/wheelhouse.sh):
 #   bash bench/run_all.sh            # collect, train, eval: ~6 min on an H100
 #   bash bench/run_all.sh protocol   # the full protocol, as many updates as PROTOCOL_STEPS says
+#   bash bench/run_all.sh ant        # ant parity (float32 matmuls), expert + oracle success, 1M ant collection
 set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 OUT=${OUT:-bench/out}; mkdir -p "$OUT"; export OUT
@@ -13,6 +14,12 @@ if [ "${1:-}" = protocol ]; then
   exit
 fi
 nvidia-smi --query-gpu=name --format=csv,noheader
+if [ "${1:-}" = ant ]; then
+  run 60 bench/bench_ant.py --layouts medium --batch 1024 --walls local --ogbench-steps 2000 --steps 20
+  run 200 bench/bench_oracle.py --layouts large giant --episodes 50
+  run 150 bench/bench_collect.py --dataset antmaze-large-navigate --walls local --ogbench-steps 2000 --repeats 1
+  exit
+fi
 run 120 bench/bench_collect.py --walls local cells --steps 101 --ogbench-steps 5000
 run 240 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 200 --configs float32:1 float32:8 bfloat16:8
 run 150 bench/bench_eval.py --seeds 1 8

@@ -24,7 +24,10 @@ def tiny_dataset_dir(tmp_path_factory):
 
     from mjx_gcrl import collect
 
-    root = tmp_path_factory.getbasetemp().parent
+    # Under xdist every worker's basetemp sits in this session's own directory; without it
+    # the parent is pytest's root shared by all sessions, where an old dataset would be reused.
+    base = tmp_path_factory.getbasetemp()
+    root = base.parent if os.environ.get('PYTEST_XDIST_WORKER') else base
     d = root / 'tiny_datasets'
     with open(root / 'tiny_datasets.lock', 'w') as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
