@@ -277,12 +277,13 @@ class PPO:
         return ppo_terms(gaussian_log_prob(batch['u'], mean, std), batch['log_prob'], batch['adv'],
                          self._v(params, norm, batch['obs']), batch['ret'], entropy, self.cfg)
 
-    def iteration(self, ts: TrainState):
+    def learn(self, params, opt_state, norm: Normalizer, traj: Transition, key):
+        """GAE and the minibatch epochs on one rollout `traj` ([T, N, ...] leaves) ->
+        (params, opt_state, norm, metrics). The rollout may come from any env, in JAX or not."""
         cfg = self.cfg
-        key, k_roll, k_perm, k_ent = jax.random.split(ts.key, 4)
-        env_state, traj = self.rollout(ts.params, ts.norm, ts.env_state, k_roll)
-        values = self._v(ts.params, ts.norm, traj.obs)
-        next_values = self._v(ts.params, ts.norm, traj.next_obs)
+        k_perm, k_ent = jax.random.split(key)
+        values = self._v(params, norm, traj.obs)
+        next_values = self._v(params, norm, traj.next_obs)
         adv, ret = gae(traj.reward, values, next_values, traj.terminated, traj.done, cfg.discount, cfg.gae_lambda)
         flat = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]),
                             dict(obs=traj.obs, u=traj.u, log_prob=traj.log_prob, adv=adv, ret=ret))
@@ -292,7 +293,7 @@ class PPO:
             params, opt_state = carry
             idx, k = xs
             mb = jax.tree.map(lambda x: x[idx], flat)
-            (_, info), grads = jax.value_and_grad(self.loss, has_aux=True)(params, ts.norm, mb, k)
+            (_, info), grads = jax.value_and_grad(self.loss, has_aux=True)(params, norm, mb, k)
             # One optimiser (and gradient clip) per network: a large value gradient early on
             # must not scale the policy's step down through a shared global-norm clip.
             new_params, new_opt = {}, {}
@@ -305,14 +306,20 @@ class PPO:
         perms = jax.vmap(lambda k: jax.random.permutation(k, n))(jax.random.split(k_perm, cfg.update_epochs))
         idx = perms.reshape(cfg.update_epochs * cfg.num_minibatches, n // cfg.num_minibatches)
         ent_keys = jax.random.split(k_ent, idx.shape[0])
-        (params, opt_state), info = jax.lax.scan(sgd, (ts.params, ts.opt_state), (idx, ent_keys))
-        norm = ts.norm.update(traj.obs) if cfg.normalize_obs else ts.norm
+        (params, opt_state), info = jax.lax.scan(sgd, (params, opt_state), (idx, ent_keys))
+        norm = norm.update(traj.obs) if cfg.normalize_obs else norm
         metrics = {k: v.mean() for k, v in info.items()}
         metrics.update({f'env/{k}': v.mean() for k, v in traj.metrics.items()})
         metrics['reward'] = traj.reward.mean() / cfg.reward_scale
         metrics['done_frac'] = traj.done.mean()
         metrics['terminated_frac'] = traj.terminated.mean()
         metrics['std'] = self._dist(params, norm, traj.obs[0])[1].mean()
+        return params, opt_state, norm, metrics
+
+    def iteration(self, ts: TrainState):
+        key, k_roll, k_learn = jax.random.split(ts.key, 3)
+        env_state, traj = self.rollout(ts.params, ts.norm, ts.env_state, k_roll)
+        params, opt_state, norm, metrics = self.learn(ts.params, ts.opt_state, ts.norm, traj, k_learn)
         ts = ts.replace(params=params, opt_state=opt_state, norm=norm, env_state=env_state, key=key,
                         iteration=ts.iteration + 1)
         return ts, metrics

@@ -1,6 +1,7 @@
 """PPO pieces against hand-computed values, PPO learning a toy task, the direction env's
 reward, and the shipped ant expert walking where it is told."""
 
+import dataclasses
 import math
 import os
 
@@ -254,3 +255,41 @@ def test_train_writes_atomically_and_resumes(tmp_path):
     assert card['policy_hidden'] == [8] and card['env']['direction_every'] == 100 and card['env_steps'] == 0
     expert.train(cfg, log=logs.append)
     assert any(s.startswith('resumed from') for s in logs)
+
+
+def test_maze_finetune_runs_from_the_shipped_policy_and_resumes(tmp_path):
+    """The C-engine maze fine-tuner: starts from a policy file alone, writes a loadable
+    expert with its fine-tune card, and a second run continues from its own state."""
+    if not os.path.isfile(expert.ASSET_PATH):
+        pytest.skip('no shipped ant expert')
+    from mjx_gcrl import expert_maze
+
+    cfg = expert_maze.MazeFinetuneConfig(init=os.path.dirname(expert.ASSET_PATH), out=str(tmp_path), mazes=('tiny',),
+                                         num_envs=4, unroll_length=8, num_minibatches=2, update_epochs=1,
+                                         iterations=2, save_every_s=1e9)
+    logs = []
+    m = expert_maze.finetune(cfg, log=logs.append)
+    assert 'fresh value net' in logs[0] and np.isfinite(m['policy_loss']) and m['env/speed'] > 0.0
+    _, _, _, card = expert.load_expert_file(str(tmp_path / 'ant_expert.npz'))
+    assert card['finetune']['iterations'] == 2 and card['finetune']['env_steps'] == 64
+    policy = expert.load_expert(str(tmp_path / 'ant_expert.npz'))
+    assert policy(jnp.zeros(27), jnp.array([1.0, 0.0])).shape == (8,)
+    logs.clear()
+    expert_maze.finetune(dataclasses.replace(cfg, iterations=1), log=logs.append)
+    assert logs[0].startswith('continuing') and 'ppo_state.msgpack' in logs[0]
+    rows = open(tmp_path / 'progress.csv').read().strip().splitlines()
+    assert len(rows) == 1 + 3  # header + 2 + 1 iterations
+
+
+def test_c_maze_rewards_speed_along_the_direction():
+    from mjx_gcrl import expert_maze
+
+    env = expert_maze.CMazes(('tiny',), 2, 1000, expert.DirectionEnvConfig(), np.random.default_rng(0))
+    d = env.directions()
+    assert np.allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-4)
+    xy0 = np.stack([x.qpos[:2].copy() for x in env.data])
+    reward, term, trunc, speed, _ = env.step(np.zeros((2, 8)), d)
+    xy1 = np.stack([x.qpos[:2] for x in env.data])
+    np.testing.assert_allclose(speed, np.sum((xy1 - xy0) * d, 1) / env.dt, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(reward, speed + 1.0 * (term == 0), rtol=1e-6, atol=1e-9)  # zero action: no ctrl cost
+    assert env.obs(d).shape == (2, 29)
