@@ -76,7 +76,9 @@ def main():
             rows.append([name, label, f'{speed.mean():.3f}', f'{speed.std():.3f}',
                          f'{fell.sum() / (a.envs * a.steps) * 1000:.2f}', f'{a.envs * a.steps / secs:,.0f}'])
             print(rows[-1], flush=True)
-    table(f'ant expert ({card.get("env_steps", 0):,} training steps): {a.envs} envs x {a.steps} steps, '
+    ft = card.get('finetune')
+    steps = f'{card.get("env_steps", 0):,} open-floor' + (f' + {ft["env_steps"]:,} maze' if ft else '')
+    table(f'ant expert ({steps} training steps): {a.envs} envs x {a.steps} steps, '
           f'new direction every {trained.direction_every} on {jax.devices()[0].device_kind}',
           ['policy', 'physics', 'speed along direction m/s', 'std over envs', 'falls per 1000 steps', 'env steps/s'],
           rows, 'bench_expert.md')
