@@ -295,6 +295,30 @@ def _resume_blob(ts):
     return dict(params=ts.params, opt_state=ts.opt_state, norm=ts.norm, key=ts.key, iteration=ts.iteration)
 
 
+def write_run(out: str, blob: dict, card: dict) -> None:
+    """OUT/ant_expert.npz (the policy of `blob`) and OUT/ppo_state.msgpack (all of it), atomically."""
+    save_expert(os.path.join(out, 'ant_expert.npz'), blob['params']['policy'], blob['norm'], card)
+    path = os.path.join(out, 'ppo_state.msgpack')
+    tmp = f'{path}.tmp{os.getpid()}'
+    with open(tmp, 'wb') as f:
+        f.write(serialization.to_bytes(blob))
+    os.replace(tmp, path)
+
+
+def log_progress(csv_path: str, row: dict, header: list | None, log=print, echo: bool = True) -> list:
+    """Append `row` to the progress CSV (header written once per file) and echo it; returns the header."""
+    if echo:
+        log(' '.join(f'{k}={v:.4g}' if isinstance(v, float) else f'{k}={v}' for k, v in row.items()))
+    if header is None:
+        header = list(row)
+        if not os.path.isfile(csv_path):
+            with open(csv_path, 'w') as f:
+                f.write(','.join(header) + '\n')
+    with open(csv_path, 'a') as f:
+        f.write(','.join(str(row[k]) for k in header) + '\n')
+    return header
+
+
 def train(cfg: ExpertTrainConfig, log=print) -> dict:
     """Run PPO; returns the last chunk's metrics. Safe to interrupt at any point."""
     t_start = time.perf_counter()
@@ -317,12 +341,7 @@ def train(cfg: ExpertTrainConfig, log=print) -> dict:
 
     def save():
         it = int(ts.iteration)
-        save_expert(os.path.join(cfg.out, 'ant_expert.npz'), ts.params['policy'], ts.norm,
-                    _card(cfg, env, it * per_iter, it, metrics))
-        tmp = f'{state_path}.tmp{os.getpid()}'
-        with open(tmp, 'wb') as f:
-            f.write(serialization.to_bytes(_resume_blob(ts)))
-        os.replace(tmp, state_path)
+        write_run(cfg.out, _resume_blob(ts), _card(cfg, env, it * per_iter, it, metrics))
 
     while int(ts.iteration) * per_iter < cfg.env_steps:
         elapsed = time.perf_counter() - t_start
@@ -340,14 +359,7 @@ def train(cfg: ExpertTrainConfig, log=print) -> dict:
         it = int(ts.iteration)
         row = dict(iteration=it, env_steps=it * per_iter, seconds=round(time.perf_counter() - t_start, 1),
                    steps_per_s=round(cfg.chunk_iterations * per_iter / secs), **metrics)
-        log(' '.join(f'{k}={v:.4g}' if isinstance(v, float) else f'{k}={v}' for k, v in row.items()))
-        if header is None:
-            header = list(row)
-            if not os.path.isfile(csv_path):
-                with open(csv_path, 'w') as f:
-                    f.write(','.join(header) + '\n')
-        with open(csv_path, 'a') as f:
-            f.write(','.join(str(row[k]) for k in header) + '\n')
+        header = log_progress(csv_path, row, header, log)
         if time.perf_counter() - last_save >= cfg.save_every_s:
             save()
             last_save = time.perf_counter()

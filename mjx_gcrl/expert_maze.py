@@ -37,7 +37,7 @@ import numpy as np
 from flax import serialization
 
 from mjx_gcrl import mazes
-from mjx_gcrl.expert import DirectionEnv, DirectionEnvConfig, save_expert
+from mjx_gcrl.expert import DirectionEnv, DirectionEnvConfig, _resume_blob, log_progress, write_run
 from mjx_gcrl.ppo import PPO, PPOConfig, Transition
 
 
@@ -69,12 +69,12 @@ class CMazes:
     """`n` C-engine ant mazes stepped in lock step; numpy in and out."""
 
     def __init__(self, layouts, n, episode_length, env_cfg: DirectionEnvConfig, rng):
-        from mjx_gcrl.ant import AntMazeEnv, build_ant_spec
-        from mjx_gcrl.env import EnvConfig
+        from mjx_gcrl.ant import build_ant_spec
 
         self.cfg, self.rng, self.T = env_cfg, rng, episode_length
-        self.envs = [AntMazeEnv(EnvConfig(body='ant', maze=m)) for m in layouts]
-        self.models = [build_ant_spec(e.maze, 'cells').compile() for e in self.envs]
+        maze_list = [mazes.load_maze(m) for m in layouts]
+        self.tables = [mazes.tables(m) for m in maze_list]
+        self.models = [build_ant_spec(m, 'cells').compile() for m in maze_list]
         self.which = np.arange(n) % len(layouts)
         self.data = [mujoco.MjData(self.models[w]) for w in self.which]
         self.frame_skip = 5
@@ -86,25 +86,25 @@ class CMazes:
             def one(xy, g):
                 return mazes.oracle_subgoal(tb, xy, g), mazes.cell_of(tb, xy) == g
             return jax.jit(jax.vmap(one))
-        self._oracle = [oracle(e.tables) for e in self.envs]
+        self._oracle = [oracle(t) for t in self.tables]
         for i in range(n):
             self.reset(i)
 
     def _new_goal(self, i):
-        t = self.envs[self.which[i]].tables
+        t = self.tables[self.which[i]]
         vert = np.flatnonzero(np.asarray(t.vertex))
         c = self.rng.choice(vert)
         self.goal_cell[i] = c
-        self.goal_xy[i] = np.asarray(t.free_xy[c]) + self.rng.uniform(-1, 1, 2)
+        self.goal_xy[i] = np.asarray(t.free_xy[c]) + self.rng.uniform(-1, 1, 2) * (mazes.MAZE_UNIT / 4)
 
     def reset(self, i):
         m, d = self.models[self.which[i]], self.data[i]
-        t = self.envs[self.which[i]].tables
+        t = self.tables[self.which[i]]
         mujoco.mj_resetData(m, d)
         d.qpos[:] = m.qpos0 + self.rng.uniform(-0.1, 0.1, m.nq)
         d.qvel[:] = 0.1 * self.rng.standard_normal(m.nv)
         start = self.rng.integers(len(t.free_xy))
-        d.qpos[:2] = np.asarray(t.free_xy[start]) + self.rng.uniform(-1, 1, 2)
+        d.qpos[:2] = np.asarray(t.free_xy[start]) + self.rng.uniform(-1, 1, 2) * (mazes.MAZE_UNIT / 4)
         mujoco.mj_forward(m, d)
         self.t[i] = 0
         self._new_goal(i)
@@ -175,8 +175,7 @@ def finetune(cfg: MazeFinetuneConfig, log=print) -> dict:
         update_epochs=cfg.update_epochs, learning_rate=cfg.learning_rate)
     ppo = PPO(DirectionEnv(env_cfg), ppo_cfg)
     template = jax.eval_shape(ppo._init, jax.random.PRNGKey(0))
-    blob_t = dict(params=template.params, opt_state=template.opt_state, norm=template.norm, key=template.key,
-                  iteration=template.iteration)
+    blob_t = _resume_blob(template)
     state_path = os.path.join(cfg.out, 'ppo_state.msgpack')
     src = state_path if os.path.isfile(state_path) else os.path.join(cfg.init, 'ppo_state.msgpack')
     if os.path.isfile(src):
@@ -203,12 +202,8 @@ def finetune(cfg: MazeFinetuneConfig, log=print) -> dict:
     def save():
         card_out = dict(card, finetune=dict(dataclasses.asdict(cfg), iterations=it - it0,
                                             env_steps=(it - it0) * cfg.num_envs * cfg.unroll_length))
-        save_expert(os.path.join(cfg.out, 'ant_expert.npz'), params['policy'], norm, card_out)
-        tmp = f'{state_path}.tmp{os.getpid()}'
-        with open(tmp, 'wb') as f:
-            f.write(serialization.to_bytes(dict(params=params, opt_state=opt_state, norm=norm, key=key,
-                                                iteration=jnp.asarray(it, jnp.int32))))
-        os.replace(tmp, state_path)
+        write_run(cfg.out, dict(params=params, opt_state=opt_state, norm=norm, key=key,
+                                iteration=jnp.asarray(it, jnp.int32)), card_out)
 
     direction = env.directions()
     obs = env.obs(direction)
@@ -252,15 +247,7 @@ def finetune(cfg: MazeFinetuneConfig, log=print) -> dict:
             return metrics
         row = dict(iteration=it, seconds=round(time.perf_counter() - t_start, 1),
                    steps_per_s=round(cfg.num_envs * cfg.unroll_length / iter_s), **metrics)
-        if (it - it0) % 10 == 0:
-            log(' '.join(f'{k2}={v:.4g}' if isinstance(v, float) else f'{k2}={v}' for k2, v in row.items()))
-        if header is None:
-            header = list(row)
-            if not os.path.isfile(csv_path):
-                with open(csv_path, 'w') as f:
-                    f.write(','.join(header) + '\n')
-        with open(csv_path, 'a') as f:
-            f.write(','.join(str(row[k2]) for k2 in header) + '\n')
+        header = log_progress(csv_path, row, header, log, echo=(it - it0) % 10 == 0)
         if time.perf_counter() - last_save >= cfg.save_every_s:
             save()
             last_save = time.perf_counter()
