@@ -17,7 +17,8 @@ Policy = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 def make_evaluate(env: MazeEnv, num_episodes: int, episode_length: int | None = None, mesh=None):
     """Returns `run(policy, key) -> dict(success, per_task, steps)`, pure; call it inside jit.
 
-    Episodes end on success: a finished episode is frozen for the remaining steps.
+    Episodes end on success: `success` and `steps` are those of the first arrival (a
+    finished episode's later steps change neither).
     With `mesh`, the tasks x episodes batch is split over it (padded to a multiple of its
     size with repeats of the last episode, which are left out of the results). Leave it None
     when vmapping over seeds that already sit on a mesh (the Trainer does).
@@ -36,11 +37,12 @@ def make_evaluate(env: MazeEnv, num_episodes: int, episode_length: int | None = 
         def body(states, k):
             keys = place(jax.random.split(k, n))
             actions = jax.vmap(policy)(states.obs, states.goal_obs, keys)
-            # Finished episodes are frozen: stepping them would waste nothing under vmap but
-            # could teleport them out of the goal; freezing keeps the final state meaningful.
             new = jax.vmap(env.step)(states, actions)
-            new = jax.tree.map(lambda a, b: jnp.where(_bcast(states.done, a), a, b), states, new)
-            return new, None
+            # A finished episode keeps stepping (under vmap that costs nothing), but its step
+            # count stops and env.step latches `done`, so success and steps-to-goal are those
+            # of the first arrival. Only `t` is selected: a select over every array of
+            # mjx.Data would add a pass over the whole state to each of the 1000 steps.
+            return new.replace(t=jnp.where(states.done, states.t, new.t)), None
 
         states, _ = jax.lax.scan(body, states, jax.random.split(k_run, length))
         states = jax.tree.map(lambda x: x[:n], states)
@@ -50,10 +52,6 @@ def make_evaluate(env: MazeEnv, num_episodes: int, episode_length: int | None = 
                     .reshape(env.num_tasks, num_episodes).astype(jnp.float32).mean(axis=1))
 
     return run
-
-
-def _bcast(mask, x):
-    return mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim))
 
 
 def oracle_policy(env: MazeEnv):

@@ -35,3 +35,13 @@ def tiny_dataset_dir(tmp_path_factory):
             d.mkdir(exist_ok=True)
             collect.write_dataset('pointmaze-tiny-navigate', str(d), num_episodes=40, log=lambda *_: None)
     return str(d)
+
+
+# The longest tests (minutes each on a 2-core CI box) start first, so that with
+# `-n 2 --maxschedchunk 1` the workers take the rest as they free up (longest first).
+_LONGEST_FIRST = ('test_tiny_maze_learns_in_one_program', 'test_resume_gives_the_same_numbers',
+                  'test_four_devices_give_the_numbers_of_one')
+
+
+def pytest_collection_modifyitems(items):
+    items.sort(key=lambda it: _LONGEST_FIRST.index(it.name) if it.name in _LONGEST_FIRST else len(_LONGEST_FIRST))

@@ -43,7 +43,7 @@ def test_tiny_maze_learns_in_one_program():
 
 @pytest.fixture(scope='module')
 def small_cfg(tiny_dataset_dir):
-    return TrainConfig(agent='pi-hiql', seeds=2, train_steps=40, eval_interval=20, log_interval=20,
+    return TrainConfig(agent='gcivl', seeds=2, train_steps=40, eval_interval=20, log_interval=20,
                        dataset_dir=tiny_dataset_dir, **{**TINY, 'eval_episodes': 2, 'eval_episode_length': 30})
 
 
