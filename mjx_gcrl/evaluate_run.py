@@ -9,7 +9,7 @@ import os
 import jax
 import numpy as np
 
-from mjx_gcrl import config, data
+from mjx_gcrl import config, data, sharding
 from mjx_gcrl.checkpoint import Checkpoints
 from mjx_gcrl.runner import atomic_write, ensure_dataset, summarize
 from mjx_gcrl.trainer import eval_keys, seed_keys, trainer_for
@@ -25,16 +25,19 @@ def restore_run(run_dir: str, eval_episodes: int | None = None, step: int | None
         cfg = dataclasses.replace(cfg, eval_episodes=eval_episodes)
     ds = data.load_dataset(ensure_dataset(cfg))
     tr = trainer_for(cfg, int(ds.observations.shape[-1]), int(ds.actions.shape[-1]))
-    template = tr.init(seed_keys(cfg), tr.geometry(ds))
+    # Placed as train_run places them, so the Trainer's compiled init and evaluate are reused
+    # (unplaced keys would be a new input type: a second trace of the whole evaluation).
+    keys, ds = tr.place(seed_keys(cfg), ds)
+    template = tr.init(keys, tr.geometry(ds))
     ckpt = Checkpoints(os.path.join(run_dir, 'checkpoints'))
     states, step = ckpt.restore(template, step)
     ckpt.close()
-    return cfg, tr, states, step
+    return cfg, tr, states, step, keys
 
 
 def evaluate_run(run_dir: str, eval_episodes: int | None = None, step: int | None = None,
                  ogbench: bool = False, value_maps: bool = False) -> dict:
-    cfg, tr, states, step = restore_run(run_dir, eval_episodes, step)
+    cfg, tr, states, step, keys = restore_run(run_dir, eval_episodes, step)
     if value_maps:
         from mjx_gcrl import plots
         if tr.obs_dim != 2:
@@ -47,7 +50,7 @@ def evaluate_run(run_dir: str, eval_episodes: int | None = None, step: int | Non
         ev = _ogbench_eval(cfg, tr, states)
         cfg = dataclasses.replace(cfg, seeds=1)
     else:
-        ev = jax.device_get(tr.evaluate(states, eval_keys(seed_keys(cfg), step + 1)))
+        ev = sharding.to_host(tr.evaluate(states, eval_keys(keys, step + 1)))
     res = summarize(cfg, ev, step, tr.env.num_tasks)
     res['backend'] = 'ogbench' if ogbench else 'mjx'
     atomic_write(os.path.join(run_dir, f'eval-{res["backend"]}-{step}.json'), json.dumps(res, indent=1))
