@@ -3,7 +3,8 @@
 # On the device machine (after the wheel install line of ../shared/device/wheelhouse.sh):
 #   bash bench/run_all.sh            # collect, train, eval: ~6 min on an H100
 #   bash bench/run_all.sh protocol   # the full protocol, as many updates as PROTOCOL_STEPS says
-#   bash bench/run_all.sh ant        # ant parity (float32 matmuls), expert + oracle success, 1M ant collection
+#   bash bench/run_all.sh ant        # ant parity (float32 matmuls), 1M ant collection, expert + oracle success
+#   bash bench/run_all.sh ant-train  # HIQL beside Pi-HIQL on antmaze-large-navigate (ENV=... for another), 4 seeds
 set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 OUT=${OUT:-bench/out}; mkdir -p "$OUT"; export OUT
@@ -15,9 +16,14 @@ if [ "${1:-}" = protocol ]; then
 fi
 nvidia-smi --query-gpu=name --format=csv,noheader
 if [ "${1:-}" = ant ]; then
-  run 60 bench/bench_ant.py --layouts medium --batch 1024 --walls local --ogbench-steps 2000 --steps 20
+  run 60 bench/bench_ant.py --layouts medium --batch 1024 --walls local --ogbench-steps 1000 --steps 20
+  run 150 bench/bench_collect.py --dataset antmaze-large-navigate --walls local --ogbench-steps 1000 --repeats 1
   run 200 bench/bench_oracle.py --layouts large giant --episodes 50
-  run 150 bench/bench_collect.py --dataset antmaze-large-navigate --walls local --ogbench-steps 2000 --repeats 1
+  exit
+fi
+if [ "${1:-}" = ant-train ]; then
+  # collection ~1 min, compiles ~2 min, two evaluations ~2 min: the rest of the call trains
+  run 570 bench/antmaze_train.py --env "${ENV:-antmaze-large-navigate}" --seeds 4 --time-budget-s "${BUDGET:-220}"
   exit
 fi
 run 120 bench/bench_collect.py --walls local cells --steps 101 --ogbench-steps 5000
