@@ -70,7 +70,7 @@ def main():
           flush=True)
     _save('antmaze_train.json', log)
 
-    keys = seed_keys(next(iter(trainers.values())).cfg)
+    keys = seed_keys(tr0.cfg)
     states, comp = {}, {}
     for ag, tr in trainers.items():
         t0 = time.perf_counter()
