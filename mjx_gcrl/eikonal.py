@@ -162,20 +162,44 @@ def directional_derivatives(value_fn: Callable, params, observations, goals, dir
     return dv
 
 
-def eikonal_residual(value_fn, params, observations, goals, speeds):
-    """Residual S |grad_s d| - 1 per head and sample ([H, B]) and the gradient norms."""
-    grad_norm = _safe_norm(input_gradients(value_fn, params, observations, goals))
+def value_and_data_derivative(value_fn: Callable, params, observations, goals, cfg: 'EikonalConfig',
+                              next_observations=None):
+    """V(s, g) [H, B] and the derivative the data residual needs, from one forward pass.
+
+    'eikonal': grad_s V [H, B, d] (one reverse pass per head); 'hjb': grad_s V . (s' - s)
+    [H, B] (one forward-mode pass). A value loss on the same (s, g) reads V from here
+    instead of running the network a second time.
+    """
+    def values(s):
+        v = value_fn(params, s, goals)
+        return v.sum(axis=-1), v
+    if cfg.variant == 'eikonal':
+        grads, v = jax.jacrev(values, has_aux=True)(observations)
+        return v, grads
+    v, dv = jax.jvp(lambda s: value_fn(params, s, goals), (observations,), (next_observations - observations,))
+    return v, dv
+
+
+def eikonal_residual(value_fn, params, observations, goals, speeds, grads=None):
+    """Residual S |grad_s d| - 1 per head and sample ([H, B]) and the gradient norms.
+
+    `grads` ([H, B, d]), when given, are the input gradients already computed.
+    """
+    if grads is None:
+        grads = input_gradients(value_fn, params, observations, goals)
+    grad_norm = _safe_norm(grads)
     return speeds * grad_norm - 1.0, grad_norm
 
 
-def hjb_residual(value_fn, params, observations, goals, next_observations, speeds):
+def hjb_residual(value_fn, params, observations, goals, next_observations, speeds, dv=None):
     """Residual S grad_s V . (s' - s) - 1 ([H, B]).
 
     Sign: with reward -1 per step, V(s') - V(s) = 1 along a step towards the goal, so the
     first-order condition is grad_s V . (s' - s) = 1, i.e. -grad_s d . (s' - s) = 1 with
     d = -V. (Writing +grad_s d . (s' - s) would ask the travel time to grow along the data.)
     """
-    dv = directional_derivatives(value_fn, params, observations, goals, next_observations - observations)
+    if dv is None:
+        dv = directional_derivatives(value_fn, params, observations, goals, next_observations - observations)
     return speeds * dv - 1.0, dv
 
 
@@ -189,20 +213,22 @@ def sample_wall_points(key, geometry: SpeedGeometry, num: int):
 
 
 def eikonal_loss(value_fn: Callable, params, batch, cfg: EikonalConfig,
-                 geometry: Optional[SpeedGeometry] = None, key=None):
+                 geometry: Optional[SpeedGeometry] = None, key=None, derivative=None):
     """weight * (sum_h mean_b residual^2 [+ obstacle_weight * the same at wall points]).
 
     Uses batch['observations'], batch['value_goals'] and, for the 'hjb' variant,
-    batch['next_observations']. `key` is needed only for the obstacle term. Returns
-    (loss, info) with unprefixed info keys.
+    batch['next_observations']. `key` is needed only for the obstacle term. `derivative`,
+    when given, is the second output of `value_and_data_derivative` on this batch (then
+    the data residual runs no network pass of its own). Returns (loss, info) with
+    unprefixed info keys.
     """
     obs, goals = batch['observations'], batch['value_goals']
     s = speed(cfg, geometry, obs)
     if cfg.variant == 'eikonal':
-        res, grad_norm = eikonal_residual(value_fn, params, obs, goals, s)
+        res, grad_norm = eikonal_residual(value_fn, params, obs, goals, s, grads=derivative)
         info = {'grad_norm_mean': grad_norm.mean()}
     else:
-        res, dv = hjb_residual(value_fn, params, obs, goals, batch['next_observations'], s)
+        res, dv = hjb_residual(value_fn, params, obs, goals, batch['next_observations'], s, dv=derivative)
         info = {'directional_mean': dv.mean()}
     data_loss = jnp.sum(jnp.mean(res * res, axis=-1))
     info.update(data_loss=data_loss, residual_mean=res.mean(), residual_abs_mean=jnp.abs(res).mean(),

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import optax
 
 from mjx_gcrl import eikonal
-from mjx_gcrl.agents.hiql import (actor_info, awr_loss, awr_weights, eikonal_term, ivl_value_loss, polyak,
+from mjx_gcrl.agents.hiql import (actor_info, awr_loss, awr_weights, ivl_value_loss, online_value_and_eikonal, polyak,
                                   prefixed, trainable)
 from mjx_gcrl.eikonal import EikonalConfig, SpeedGeometry
 from mjx_gcrl.networks import GCActor, GCValue
@@ -85,11 +85,13 @@ class GCIVLAgent(flax.struct.PyTreeNode):
     def _value(self, params, s, g):
         return self.nets.value.apply({'params': params}, s, g)
 
-    def value_loss(self, batch, grad_params):
+    def value_loss(self, batch, grad_params, v=None):
+        """The IVL loss; `v`, when given, is V(s, g) of grad_params' value net, already computed."""
         target = self.params['target_value']
         next_v_t = self._value(target, batch['next_observations'], batch['value_goals'])
         v_t = self._value(target, batch['observations'], batch['value_goals'])
-        v = self._value(grad_params['value'], batch['observations'], batch['value_goals'])
+        if v is None:
+            v = self._value(grad_params['value'], batch['observations'], batch['value_goals'])
         return ivl_value_loss(v, next_v_t, v_t, batch['rewards'], batch['masks'], self.config.discount,
                               self.config.expectile)
 
@@ -103,15 +105,12 @@ class GCIVLAgent(flax.struct.PyTreeNode):
         return loss, actor_info(loss, weights, adv, dist, batch['actions'])
 
     def total_loss(self, batch, grad_params, key):
-        value_loss, value_info = self.value_loss(batch, grad_params)
+        v, eik_loss, eik_info = online_value_and_eikonal(self.config.eikonal, self.nets.value,
+                                                         grad_params['value'], batch, self.geometry, key)
+        value_loss, value_info = self.value_loss(batch, grad_params, v=v)
         actor_loss, act_info = self.actor_loss(batch, grad_params)
-        total = value_loss + actor_loss
-        info = {**prefixed('value', value_info), **prefixed('actor', act_info)}
-        if self.config.eikonal.enabled:
-            loss, sub = eikonal_term(self.config.eikonal, self.nets.value, grad_params['value'], batch,
-                                     self.geometry, key)
-            total = total + loss
-            info.update(prefixed('eikonal', sub))
+        total = value_loss + actor_loss + eik_loss
+        info = {**prefixed('value', value_info), **prefixed('actor', act_info), **prefixed('eikonal', eik_info)}
         info['total_loss'] = total
         return total, info
 

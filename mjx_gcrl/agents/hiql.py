@@ -82,11 +82,22 @@ def trainable(params):
     return {k: v for k, v in params.items() if k != 'target_value'}
 
 
-def eikonal_term(cfg: EikonalConfig, value_net, value_params, batch, geometry, key):
-    """The regulariser on the current value net, differentiated w.r.t. its full state input."""
+def online_value_and_eikonal(cfg: EikonalConfig, value_net, value_params, batch, geometry, key):
+    """V(s, g) of the online value net on (observations, value_goals), and the Eikonal term.
+
+    With the regulariser on, V and its input derivative come from one forward pass of the
+    value net, shared by the value loss and the residual. Returns (V [H, B], loss, info);
+    loss 0 and info {} when the regulariser is off.
+    """
     def value_fn(p, s, g):
         return value_net.apply({'params': p}, s, g)
-    return eikonal.eikonal_loss(value_fn, value_params, batch, cfg, geometry, key)
+    obs, goals = batch['observations'], batch['value_goals']
+    if not cfg.enabled:
+        return value_fn(value_params, obs, goals), 0.0, {}
+    v, derivative = eikonal.value_and_data_derivative(value_fn, value_params, obs, goals, cfg,
+                                                      batch.get('next_observations'))
+    loss, info = eikonal.eikonal_loss(value_fn, value_params, batch, cfg, geometry, key, derivative=derivative)
+    return v, loss, info
 
 
 # ----------------------------------------------------------------------------------------
@@ -170,14 +181,16 @@ class HIQLAgent(flax.struct.PyTreeNode):
     def _rep(self, params, s, g):
         return self.nets.value.apply({'params': params}, s, g, method=GCValue.rep)
 
-    def value_loss(self, batch, grad_params):
+    def value_loss(self, batch, grad_params, v=None):
+        """The IVL loss; `v`, when given, is V(s, g) of grad_params' value net, already computed."""
         target = self.params['target_value']
         b = batch['observations'].shape[0]
         # Both target-net passes as one batch of 2B (every sample is independent).
         v_t_both = self._value(target, jnp.concatenate([batch['next_observations'], batch['observations']]),
                                jnp.concatenate([batch['value_goals'], batch['value_goals']]))
         next_v_t, v_t = v_t_both[:, :b], v_t_both[:, b:]
-        v = self._value(grad_params['value'], batch['observations'], batch['value_goals'])
+        if v is None:
+            v = self._value(grad_params['value'], batch['observations'], batch['value_goals'])
         return ivl_value_loss(v, next_v_t, v_t, batch['rewards'], batch['masks'], self.config.discount,
                               self.config.expectile)
 
@@ -219,20 +232,17 @@ class HIQLAgent(flax.struct.PyTreeNode):
         return loss, actor_info(loss, weights, adv, dist, target_rep)
 
     def total_loss(self, batch, grad_params, key):
-        info = {}
-        total = 0.0
+        v, total, eik_info = online_value_and_eikonal(self.config.eikonal, self.nets.value, grad_params['value'],
+                                                      batch, self.geometry, key)
+        info = prefixed('eikonal', eik_info)
         pre = self.actor_value_pass(batch)
-        terms = [('value', self.value_loss), ('low_actor', functools.partial(self.low_actor_loss, pre=pre)),
+        terms = [('value', functools.partial(self.value_loss, v=v)),
+                 ('low_actor', functools.partial(self.low_actor_loss, pre=pre)),
                  ('high_actor', functools.partial(self.high_actor_loss, pre=pre))]
         for prefix, fn in terms:
             loss, sub = fn(batch, grad_params)
             total = total + loss
             info.update(prefixed(prefix, sub))
-        if self.config.eikonal.enabled:
-            loss, sub = eikonal_term(self.config.eikonal, self.nets.value, grad_params['value'], batch,
-                                     self.geometry, key)
-            total = total + loss
-            info.update(prefixed('eikonal', sub))
         info['total_loss'] = total
         return total, info
 
