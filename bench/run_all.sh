@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Every GPU benchmark of bench/, sized to fit one 10-minute device command; tables go to $OUT.
 # On the device machine (after the wheel install line of ../shared/device/wheelhouse.sh):
-#   bash bench/run_all.sh            # collect, train, eval: ~6 min on an H100
+#   bash bench/run_all.sh            # collect, train, eval, a kernel profile of training: ~7 min on an H100
 #   bash bench/run_all.sh protocol   # the full protocol, as many updates as PROTOCOL_STEPS says
 #   bash bench/run_all.sh ant        # ant parity (float32 matmuls), 1M ant collection, expert + oracle success
 #   bash bench/run_all.sh ant-train  # HIQL beside Pi-HIQL on antmaze-large-navigate (ENV=... for another), 4 seeds
@@ -29,3 +29,4 @@ fi
 run 120 bench/bench_collect.py --walls local cells --steps 101 --ogbench-steps 5000
 run 240 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 200 --configs float32:1 float32:8 bfloat16:8
 run 150 bench/bench_eval.py --seeds 1 8
+run 90 bench/profile_train.py --agent pi-hiql --seeds 8 --dtype bfloat16 --chunk 100

@@ -1,0 +1,116 @@
+"""Where one training update's device time goes: the kernels of a profiled scanned chunk.
+
+  python bench/profile_train.py [--agent pi-hiql] [--seeds 8] [--dtype bfloat16] [--chunk 100] [--top 25]
+
+Runs `Trainer.run_chunk` (the same scanned, seed-vmapped program `train.py` runs) twice to
+compile and warm up, then once under `jax.profiler.trace`, and sums the device events of
+the trace by kernel name. Printed per update: wall time, device busy time (the union of
+kernel intervals, so idle gaps between launches show as wall - busy), kernel launches,
+and the top kernels by time. The trace itself is kept under $OUT (or bench/out) for
+TensorBoard / Perfetto.
+"""
+
+import argparse
+import collections
+import dataclasses
+import glob
+import gzip
+import json
+import os
+import time
+
+import jax
+
+from bench.common import table
+from mjx_gcrl import collect, data
+from mjx_gcrl.config import TrainConfig
+from mjx_gcrl.trainer import Trainer, seed_keys
+
+
+def device_events(trace_path):
+    """(name, start_us, duration_us) of every complete event on a device track of a Perfetto trace."""
+    with gzip.open(trace_path, 'rt') as f:
+        trace = json.load(f)
+    events = trace['traceEvents'] if isinstance(trace, dict) else trace
+    names = {e['pid']: e.get('args', {}).get('name', '') for e in events
+             if e.get('ph') == 'M' and e.get('name') == 'process_name'}
+    device_pids = {pid for pid, n in names.items() if '/device:' in n and 'CPU' not in n.upper()}
+    return [(e['name'], float(e['ts']), float(e.get('dur', 0.0))) for e in events
+            if e.get('ph') == 'X' and e.get('pid') in device_pids], sorted(set(names.values()))
+
+
+def busy_time(events):
+    """Length of the union of the event intervals (streams overlap; count overlapping time once)."""
+    total, end = 0.0, -float('inf')
+    for _, start, dur in sorted(events, key=lambda e: e[1]):
+        stop = start + dur
+        if start > end:
+            total += dur
+        elif stop > end:
+            total += stop - end
+        end = max(end, stop)
+    return total
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument('--env', default='pointmaze-medium-navigate')
+    p.add_argument('--agent', default='pi-hiql')
+    p.add_argument('--seeds', type=int, default=8)
+    p.add_argument('--dtype', default='bfloat16')
+    p.add_argument('--chunk', type=int, default=100)
+    p.add_argument('--batch-size', type=int, default=1024)
+    p.add_argument('--num-episodes', type=int, default=100, help='episodes of the in-memory dataset')
+    p.add_argument('--top', type=int, default=25)
+    a = p.parse_args()
+    out = os.environ.get('OUT') or 'bench/out'
+    os.makedirs(out, exist_ok=True)
+    ds = data.dataset_from_arrays(collect.collect(collect.load_recipe(a.env), num_episodes=a.num_episodes))
+    cfg = TrainConfig(env=a.env, agent=a.agent, seeds=a.seeds, dtype=a.dtype, batch_size=a.batch_size,
+                      log_interval=a.chunk, eval_interval=a.chunk, train_steps=a.chunk, progress=False)
+    tr = Trainer(cfg)
+    st = tr.init(seed_keys(cfg), tr.geometry(ds))
+    for _ in range(2):  # compile, then one warm chunk
+        st, _ = tr.run_chunk(st, ds)
+        jax.block_until_ready(st)
+    trace_dir = os.path.join(out, 'trace_train')
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+        t0 = time.perf_counter()
+        st, _ = tr.run_chunk(st, ds)
+        jax.block_until_ready(st)
+        wall = time.perf_counter() - t0
+    paths = sorted(glob.glob(os.path.join(trace_dir, '**', '*perfetto_trace.json.gz'), recursive=True))
+    if not paths:
+        raise SystemExit(f'no perfetto trace was written under {trace_dir}')
+    events, tracks = device_events(paths[-1])
+    n = a.chunk
+    title = (f'{a.agent}, {a.seeds} seeds, {a.dtype}, batch {a.batch_size}, {n} scanned updates, '
+             f'on {jax.devices()[0].device_kind}')
+    if not events:
+        print(f'{title}: {wall / n * 1e3:.3f} ms per update; the trace has no device tracks '
+              f'(tracks: {tracks}), so there are no kernels to sum (a CPU backend runs no device kernels).')
+        return
+    per = collections.defaultdict(lambda: [0.0, 0])
+    for name, _, dur in events:
+        per[name][0] += dur
+        per[name][1] += 1
+    busy = busy_time(events)
+    kernel_sum = sum(v[0] for v in per.values())
+    summary = [['wall per update (ms)', f'{wall / n * 1e3:.3f}'],
+               ['device busy per update (ms)', f'{busy / n / 1e3:.3f}'],
+               ['kernel time per update (ms, summed)', f'{kernel_sum / n / 1e3:.3f}'],
+               ['kernel launches per update', f'{len(events) / n:.0f}'],
+               ['distinct kernels', f'{len(per)}'],
+               ['seed-updates/s', f'{a.seeds * n / wall:,.0f}']]
+    table(title, ['quantity', 'value'], summary, 'profile_train_summary.md')
+    top = sorted(per.items(), key=lambda kv: -kv[1][0])[:a.top]
+    rows = [[name[:70], f'{t / n:.1f}', f'{100 * t / kernel_sum:.1f}', f'{c / n:.1f}'] for name, (t, c) in top]
+    table(f'top kernels, {title}', ['kernel', 'us per update', '% of kernel time', 'launches per update'],
+          rows, 'profile_train_kernels.md')
+    with open(os.path.join(out, 'profile_train.json'), 'w') as f:
+        json.dump(dict(config=dataclasses.asdict(cfg), wall_s=wall, updates=n, busy_us=busy,
+                       kernels={k: v for k, v in per.items()}), f, indent=1)
+
+
+if __name__ == '__main__':
+    main()
