@@ -93,21 +93,55 @@ class GCValue(nn.Module):
     def setup(self):
         if self.rep_dim is not None:
             self.goal_rep = GoalRep(self.hidden_dims, self.rep_dim, layer_norm=self.layer_norm, dtype=self.dtype)
-        heads = ensemblize(MLP, self.num_heads)
+        # Each head reads its own copy of the input (in_axes=0): the same values as one shared
+        # input, and the input gradient of every head comes out of one reverse pass.
+        heads = ensemblize(MLP, self.num_heads, in_axes=0)
         self.heads = heads((*self.hidden_dims, 1), activate_final=False, layer_norm=self.layer_norm,
                            dtype=self.dtype)
 
     def rep(self, observations, goals):
         return self.goal_rep(jnp.concatenate([observations, goals], axis=-1))
 
+    def head_inputs(self, observations, z):
+        """concat(s, z) as one copy per head: [num_heads, ..., d + dim z]."""
+        x = jnp.concatenate([observations, z.astype(observations.dtype)], axis=-1)
+        return jnp.broadcast_to(x, (self.num_heads, *x.shape))
+
+    def heads_on(self, inputs):
+        """V_h of per-head inputs [num_heads, ..., D] (as `head_inputs` makes): [num_heads, ...]."""
+        return self.heads(inputs)[..., 0].astype(_out_dtype(self.dtype))
+
     def from_rep(self, observations, z):
         """The heads on concat(s, z) for a given goal input z (phi([s; g]), or g without phi)."""
-        v = self.heads(jnp.concatenate([observations, z.astype(observations.dtype)], axis=-1))
-        return v[..., 0].astype(_out_dtype(self.dtype))
+        return self.heads_on(self.head_inputs(observations, z))
 
     def __call__(self, observations, goals):
         z = goals if self.rep_dim is None else self.rep(observations, goals)
         return self.from_rep(observations, z)
+
+
+def value_and_state_gradients(net: GCValue, params, observations, goals):
+    """(V_h(s, g) [H, B], grad_s V_h(s, g) [H, B, d]) of a GCValue, by reverse passes without waste.
+
+    `jax.jacrev` over the H heads would send each head's one-hot cotangent through all H
+    heads. Here each head reads its own copy of concat(s, phi([s; g])), so one reverse pass
+    with cotangent 1 gives every head's input gradient; phi then runs one reverse pass per
+    head (its input gradient differs per head). Same result as `jax.jacrev`.
+    """
+    def apply(method, *args):
+        return net.apply({'params': params}, *args, method=method)
+
+    if net.rep_dim is None:
+        z, rep_vjp = goals, None
+    else:
+        z, rep_vjp = jax.vjp(lambda s: apply(GCValue.rep, s, goals), observations)
+    v, heads_vjp = jax.vjp(lambda x: apply(GCValue.heads_on, x), apply(GCValue.head_inputs, observations, z))
+    (dx,) = heads_vjp(jnp.ones_like(v))
+    d = observations.shape[-1]
+    grads = dx[..., :d].astype(observations.dtype)
+    if rep_vjp is not None:
+        grads = grads + jax.vmap(lambda c: rep_vjp(c.astype(z.dtype))[0])(dx[..., d:])
+    return v, grads
 
 
 class Gaussian(flax.struct.PyTreeNode):

@@ -295,3 +295,31 @@ def test_shared_value_forward_equals_separate_terms(name, variant):
     assert float(info['eikonal/loss']) > 0
     np.testing.assert_allclose(loss, ref_loss, rtol=1e-5)
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6), grads, ref_grads)
+
+
+@pytest.mark.parametrize('rep_dim', [None, 3])
+def test_value_and_state_gradients_equal_jacrev(rep_dim):
+    """The per-head reverse pass gives V and grad_s V exactly as jax.jacrev over the heads,
+    with and without the goal representation phi; and so do their parameter gradients."""
+    from mjx_gcrl import eikonal
+    from mjx_gcrl.networks import GCValue, value_and_state_gradients
+    net = GCValue((16, 16), rep_dim=rep_dim)
+    batch = make_batch(jax.random.PRNGKey(8))
+    s, g = batch['observations'], batch['value_goals']
+    params = jax.jit(net.init)(jax.random.PRNGKey(9), s, g)['params']
+
+    def value_fn(p, s_, g_):
+        return net.apply({'params': p}, s_, g_)
+
+    v, grads = jax.jit(lambda p: value_and_state_gradients(net, p, s, g))(params)
+    np.testing.assert_allclose(v, value_fn(params, s, g), rtol=1e-5, atol=1e-6)
+    ref = jax.jit(lambda p: eikonal.input_gradients(value_fn, p, s, g))(params)
+    assert grads.shape == ref.shape == (2, B, OBS)
+    np.testing.assert_allclose(grads, ref, rtol=1e-5, atol=1e-6)
+    assert np.abs(np.asarray(grads[0] - grads[1])).max() > 1e-4  # the heads differ: no mixing hides here
+
+    def sq(fn):
+        return jax.jit(jax.grad(lambda p: jnp.sum(fn(p) ** 2)))(params)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6),
+                 sq(lambda p: value_and_state_gradients(net, p, s, g)[1]),
+                 sq(lambda p: eikonal.input_gradients(value_fn, p, s, g)))

@@ -23,7 +23,7 @@ import optax
 
 from mjx_gcrl import eikonal
 from mjx_gcrl.eikonal import EikonalConfig, SpeedGeometry
-from mjx_gcrl.networks import GCActor, GCValue
+from mjx_gcrl.networks import GCActor, GCValue, value_and_state_gradients
 
 ADV_WEIGHT_CLIP = 100.0
 
@@ -94,8 +94,11 @@ def online_value_and_eikonal(cfg: EikonalConfig, value_net, value_params, batch,
     obs, goals = batch['observations'], batch['value_goals']
     if not cfg.enabled:
         return value_fn(value_params, obs, goals), 0.0, {}
-    v, derivative = eikonal.value_and_data_derivative(value_fn, value_params, obs, goals, cfg,
-                                                      batch.get('next_observations'))
+    if cfg.variant == 'eikonal':
+        v, derivative = value_and_state_gradients(value_net, value_params, obs, goals)
+    else:
+        v, derivative = eikonal.value_and_data_derivative(value_fn, value_params, obs, goals, cfg,
+                                                          batch.get('next_observations'))
     loss, info = eikonal.eikonal_loss(value_fn, value_params, batch, cfg, geometry, key, derivative=derivative)
     return v, loss, info
 
