@@ -26,7 +26,7 @@ if [ "${1:-}" = ant-train ]; then
   run 570 bench/antmaze_train.py --env "${ENV:-antmaze-large-navigate}" --seeds 4 --time-budget-s "${BUDGET:-220}"
   exit
 fi
-run 120 bench/bench_collect.py --walls local cells --steps 101 --ogbench-steps 5000
+run 120 bench/bench_collect.py --walls local --repeats 1 --ogbench-steps 5000
 run 240 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 200 --configs float32:1 float32:8 bfloat16:8
 run 100 bench/bench_eval.py --seeds 1
 run 90 bench/profile_train.py --agent pi-hiql --seeds 8 --dtype bfloat16 --chunk 100
