@@ -28,15 +28,34 @@ from mjx_gcrl.trainer import Trainer, seed_keys
 
 
 def device_events(trace_path):
-    """(name, start_us, duration_us) of every complete event on a device track of a Perfetto trace."""
+    """Complete events on the device tracks of a Perfetto trace, split by what the track holds.
+
+    Returns (kernels, ops, track names): kernels are the (name, start_us, duration_us) of the
+    GPU stream lines; ops those of the derived "XLA Ops" line (HLO op names), if present.
+    """
     with gzip.open(trace_path, 'rt') as f:
         trace = json.load(f)
     events = trace['traceEvents'] if isinstance(trace, dict) else trace
-    names = {e['pid']: e.get('args', {}).get('name', '') for e in events
+    procs = {e['pid']: e.get('args', {}).get('name', '') for e in events
              if e.get('ph') == 'M' and e.get('name') == 'process_name'}
-    device_pids = {pid for pid, n in names.items() if '/device:' in n and 'CPU' not in n.upper()}
-    return [(e['name'], float(e['ts']), float(e.get('dur', 0.0))) for e in events
-            if e.get('ph') == 'X' and e.get('pid') in device_pids], sorted(set(names.values()))
+    threads = {(e['pid'], e.get('tid')): e.get('args', {}).get('name', '') for e in events
+               if e.get('ph') == 'M' and e.get('name') == 'thread_name'}
+    device = {pid for pid, n in procs.items() if '/device:' in n and 'CPU' not in n.upper()}
+
+    def line(e):
+        return threads.get((e['pid'], e.get('tid')), '')
+
+    dev = [e for e in events if e.get('ph') == 'X' and e.get('pid') in device]
+    streams = [e for e in dev if 'stream' in line(e).lower()]
+    if not streams:  # no stream-named lines: every line that is not a derived summary line
+        streams = [e for e in dev if not any(w in line(e) for w in ('XLA', 'Steps', 'Framework', 'Source'))]
+    ops = [e for e in dev if line(e) == 'XLA Ops']
+
+    def rows(es):
+        return [(e['name'], float(e['ts']), float(e.get('dur', 0.0))) for e in es]
+    names = sorted({procs.get(pid, '') + ' / ' + n for (pid, _), n in threads.items() if pid in device}
+                   or set(procs.values()))
+    return rows(streams), rows(ops), names
 
 
 def busy_time(events):
@@ -82,7 +101,7 @@ def main():
     paths = sorted(glob.glob(os.path.join(trace_dir, '**', '*perfetto_trace.json.gz'), recursive=True))
     if not paths:
         raise SystemExit(f'no perfetto trace was written under {trace_dir}')
-    events, tracks = device_events(paths[-1])
+    events, ops, tracks = device_events(paths[-1])
     n = a.chunk
     title = (f'{a.agent}, {a.seeds} seeds, {a.dtype}, batch {a.batch_size}, {n} scanned updates, '
              f'on {jax.devices()[0].device_kind}')
@@ -107,6 +126,17 @@ def main():
     rows = [[name[:70], f'{t / n:.1f}', f'{100 * t / kernel_sum:.1f}', f'{c / n:.1f}'] for name, (t, c) in top]
     table(f'top kernels, {title}', ['kernel', 'us per update', '% of kernel time', 'launches per update'],
           rows, 'profile_train_kernels.md')
+    print('device tracks:', tracks)
+    if ops:  # the same time by HLO op (fusion names map back to the optimized HLO)
+        per_op = collections.defaultdict(lambda: [0.0, 0])
+        for name, _, dur in ops:
+            per_op[name][0] += dur
+            per_op[name][1] += 1
+        op_sum = sum(v[0] for v in per_op.values())
+        top = sorted(per_op.items(), key=lambda kv: -kv[1][0])[:a.top]
+        table(f'top HLO ops, {title}', ['op', 'us per update', '% of op time', 'runs per update'],
+              [[k[:70], f'{t / n:.1f}', f'{100 * t / op_sum:.1f}', f'{c / n:.1f}'] for k, (t, c) in top],
+              'profile_train_ops.md')
     with open(os.path.join(out, 'profile_train.json'), 'w') as f:
         json.dump(dict(config=dataclasses.asdict(cfg), wall_s=wall, updates=n, busy_us=busy,
                        kernels={k: v for k, v in per.items()}), f, indent=1)
