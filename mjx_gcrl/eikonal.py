@@ -156,37 +156,27 @@ def input_gradients(value_fn: Callable, params, observations, goals):
     return jax.jacrev(lambda s: value_fn(params, s, goals).sum(axis=-1))(observations)
 
 
+def value_and_directional_derivatives(value_fn: Callable, params, observations, goals, directions):
+    """(V_h(s_b, g_b), grad_s V_h(s_b, g_b) . u_b), both [H, B], by one forward-mode pass.
+
+    A value loss on the same (s, g) can read V from here instead of running the network again.
+    """
+    return jax.jvp(lambda s: value_fn(params, s, goals), (observations,), (directions,))
+
+
 def directional_derivatives(value_fn: Callable, params, observations, goals, directions):
     """grad_s V_h(s_b, g_b) . u_b: [H, B], by one forward-mode pass."""
-    _, dv = jax.jvp(lambda s: value_fn(params, s, goals), (observations,), (directions,))
-    return dv
+    return value_and_directional_derivatives(value_fn, params, observations, goals, directions)[1]
 
 
-def value_and_data_derivative(value_fn: Callable, params, observations, goals, cfg: 'EikonalConfig',
-                              next_observations=None):
-    """V(s, g) [H, B] and the derivative the data residual needs, from one forward pass.
-
-    'eikonal': grad_s V [H, B, d] (one reverse pass per head); 'hjb': grad_s V . (s' - s)
-    [H, B] (one forward-mode pass). A value loss on the same (s, g) reads V from here
-    instead of running the network a second time.
-    """
-    def values(s):
-        v = value_fn(params, s, goals)
-        return v.sum(axis=-1), v
-    if cfg.variant == 'eikonal':
-        grads, v = jax.jacrev(values, has_aux=True)(observations)
-        return v, grads
-    v, dv = jax.jvp(lambda s: value_fn(params, s, goals), (observations,), (next_observations - observations,))
-    return v, dv
-
-
-def eikonal_residual(value_fn, params, observations, goals, speeds, grads=None):
+def eikonal_residual(value_fn, params, observations, goals, speeds, grads=None, gradients_fn=input_gradients):
     """Residual S |grad_s d| - 1 per head and sample ([H, B]) and the gradient norms.
 
-    `grads` ([H, B, d]), when given, are the input gradients already computed.
+    `grads` ([H, B, d]), when given, are the input gradients already computed; otherwise
+    `gradients_fn(value_fn, params, s, g)` computes them.
     """
     if grads is None:
-        grads = input_gradients(value_fn, params, observations, goals)
+        grads = gradients_fn(value_fn, params, observations, goals)
     grad_norm = _safe_norm(grads)
     return speeds * grad_norm - 1.0, grad_norm
 
@@ -213,19 +203,23 @@ def sample_wall_points(key, geometry: SpeedGeometry, num: int):
 
 
 def eikonal_loss(value_fn: Callable, params, batch, cfg: EikonalConfig,
-                 geometry: Optional[SpeedGeometry] = None, key=None, derivative=None):
+                 geometry: Optional[SpeedGeometry] = None, key=None, derivative=None,
+                 gradients_fn: Callable = input_gradients):
     """weight * (sum_h mean_b residual^2 [+ obstacle_weight * the same at wall points]).
 
     Uses batch['observations'], batch['value_goals'] and, for the 'hjb' variant,
     batch['next_observations']. `key` is needed only for the obstacle term. `derivative`,
-    when given, is the second output of `value_and_data_derivative` on this batch (then
-    the data residual runs no network pass of its own). Returns (loss, info) with
-    unprefixed info keys.
+    when given, is the data residual's derivative already computed on this batch (input
+    gradients [H, B, d], or directional derivatives [H, B] for 'hjb'), so the data residual
+    runs no network pass of its own. `gradients_fn(value_fn, params, s, g) -> [H, B, d]`
+    computes input gradients where they are not given (default `input_gradients`, i.e.
+    `jax.jacrev`). Returns (loss, info) with unprefixed info keys.
     """
     obs, goals = batch['observations'], batch['value_goals']
     s = speed(cfg, geometry, obs)
     if cfg.variant == 'eikonal':
-        res, grad_norm = eikonal_residual(value_fn, params, obs, goals, s, grads=derivative)
+        res, grad_norm = eikonal_residual(value_fn, params, obs, goals, s, grads=derivative,
+                                          gradients_fn=gradients_fn)
         info = {'grad_norm_mean': grad_norm.mean()}
     else:
         res, dv = hjb_residual(value_fn, params, obs, goals, batch['next_observations'], s, dv=derivative)
@@ -241,7 +235,8 @@ def eikonal_loss(value_fn: Callable, params, batch, cfg: EikonalConfig,
         pts = sample_wall_points(key, geometry, num).astype(obs.dtype)
         wall_goals = goals[jnp.arange(num) % goals.shape[0]]
         # Obstacles use the |grad d| form in both variants: there is no data direction inside a wall.
-        res_o, norm_o = eikonal_residual(value_fn, params, pts, wall_goals, jnp.full((num,), cfg.s_min))
+        res_o, norm_o = eikonal_residual(value_fn, params, pts, wall_goals, jnp.full((num,), cfg.s_min),
+                                         gradients_fn=gradients_fn)
         obstacle_loss = jnp.sum(jnp.mean(res_o * res_o, axis=-1))
         total = total + cfg.obstacle_weight * obstacle_loss
         info.update(obstacle_loss=obstacle_loss, obstacle_grad_norm_mean=norm_o.mean())

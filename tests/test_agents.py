@@ -269,15 +269,22 @@ def test_hiql_batched_value_pass_equals_separate_calls():
                                rtol=1e-5)
 
 
-@pytest.mark.parametrize('name,variant', [('pi-hiql', 'eikonal'), ('pi-gcivl', 'hjb')])
-def test_shared_value_forward_equals_separate_terms(name, variant):
-    """The value loss reads V(s, g) from the Eikonal term's forward pass; loss and gradients
-    must equal the plain sum of separately computed terms (value loss with its own pass,
-    actor losses, eikonal_loss with its own input derivative)."""
-    from mjx_gcrl import eikonal
-    cfg = agent_config(name, eikonal={'variant': variant}, **TINY)
-    agent = jax.jit(lambda k: make_agent(name, k, OBS, ACT, cfg))(jax.random.PRNGKey(5))
+@pytest.mark.parametrize('name,variant,obstacle', [('pi-hiql', 'eikonal', False), ('pi-gcivl', 'hjb', False),
+                                                    ('pi-hiql', 'eikonal', True)])
+def test_shared_value_forward_equals_separate_terms(name, variant, obstacle):
+    """The value loss reads V(s, g) from the Eikonal term's forward pass, and input gradients
+    (also at the obstacle term's wall points) come from the per-head reverse pass; loss and
+    gradients must equal the plain sum of separately computed terms (value loss with its own
+    pass, actor losses, eikonal_loss with jax.jacrev's input gradients)."""
+    from mjx_gcrl import eikonal, mazes
+    cfg = agent_config(name, eikonal={'variant': variant, 'obstacle': obstacle}, **TINY)
     batch = make_batch(jax.random.PRNGKey(6))
+    geometry = None
+    if obstacle:  # the obstacle term needs 2-d states (a point maze) and wall cells
+        batch = {k: v[:, :2] if v.ndim == 2 and v.shape[-1] == OBS else v for k, v in batch.items()}
+        geometry = eikonal.make_geometry(mazes.load_maze('tiny'), np.asarray(batch['observations']))
+    obs_dim = batch['observations'].shape[-1]
+    agent = jax.jit(lambda k: make_agent(name, k, obs_dim, ACT, cfg, geometry))(jax.random.PRNGKey(5))
     key = jax.random.PRNGKey(7)
 
     def value_fn(p, s, g):
@@ -287,12 +294,13 @@ def test_shared_value_forward_equals_separate_terms(name, variant):
         actors = ([agent.low_actor_loss, agent.high_actor_loss] if isinstance(agent, HIQLAgent)
                   else [agent.actor_loss])
         total = agent.value_loss(batch, p)[0] + sum(fn(batch, p)[0] for fn in actors)
-        return total + eikonal.eikonal_loss(value_fn, p['value'], batch, cfg.eikonal, None, key)[0]
+        return total + eikonal.eikonal_loss(value_fn, p['value'], batch, cfg.eikonal, geometry, key)[0]
 
     params = hiql.trainable(agent.params)
     (loss, info), grads = jax.jit(jax.value_and_grad(lambda p: agent.total_loss(batch, p, key), has_aux=True))(params)
     ref_loss, ref_grads = jax.jit(jax.value_and_grad(reference))(params)
     assert float(info['eikonal/loss']) > 0
+    assert ('eikonal/obstacle_loss' in info) == obstacle
     np.testing.assert_allclose(loss, ref_loss, rtol=1e-5)
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6), grads, ref_grads)
 

@@ -86,20 +86,27 @@ def online_value_and_eikonal(cfg: EikonalConfig, value_net, value_params, batch,
     """V(s, g) of the online value net on (observations, value_goals), and the Eikonal term.
 
     With the regulariser on, V and its input derivative come from one forward pass of the
-    value net, shared by the value loss and the residual. Returns (V [H, B], loss, info);
-    loss 0 and info {} when the regulariser is off.
+    value net, shared by the value loss and the residual; input gradients (here and at the
+    obstacle term's wall points) come from `value_and_state_gradients`. Returns
+    (V [H, B], loss, info); loss 0 and info {} when the regulariser is off.
     """
     def value_fn(p, s, g):
         return value_net.apply({'params': p}, s, g)
+
+    def gradients_fn(fn, p, s, g):
+        del fn  # value_fn is value_net's apply: take the cheaper per-head reverse pass
+        return value_and_state_gradients(value_net, p, s, g)[1]
+
     obs, goals = batch['observations'], batch['value_goals']
     if not cfg.enabled:
         return value_fn(value_params, obs, goals), 0.0, {}
     if cfg.variant == 'eikonal':
         v, derivative = value_and_state_gradients(value_net, value_params, obs, goals)
     else:
-        v, derivative = eikonal.value_and_data_derivative(value_fn, value_params, obs, goals, cfg,
-                                                          batch.get('next_observations'))
-    loss, info = eikonal.eikonal_loss(value_fn, value_params, batch, cfg, geometry, key, derivative=derivative)
+        v, derivative = eikonal.value_and_directional_derivatives(value_fn, value_params, obs, goals,
+                                                                  batch['next_observations'] - obs)
+    loss, info = eikonal.eikonal_loss(value_fn, value_params, batch, cfg, geometry, key, derivative=derivative,
+                                      gradients_fn=gradients_fn)
     return v, loss, info
 
 
