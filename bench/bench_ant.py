@@ -51,11 +51,38 @@ def random_starts(maze, qpos0, rng, n):
     return qpos, 0.1 * rng.standard_normal((n, 14))
 
 
-def c_reference(maze, qpos, qvel, acts, perturb=0.0, seed=0):
+def c_reference(maze, qpos, qvel, acts, perturb=0.0, seed=0, full=False):
+    """C-engine states after the last step [P, 29] (full: every step [P, T, 29], and wall touches [P, T])."""
     ref = ant.build_ant_spec(maze, 'cells').compile()
     rng = np.random.default_rng(seed)
-    return np.stack([ant.c_rollout(ref, maze, 'cells', q + perturb * rng.standard_normal(15), v, a)[0][-1]
-                     for q, v, a in zip(qpos, qvel, acts)])
+    outs = [ant.c_rollout(ref, maze, 'cells', q + perturb * rng.standard_normal(15), v, a)
+            for q, v, a in zip(qpos, qvel, acts)]
+    if full:
+        return np.stack([o[0] for o in outs]), np.stack([o[1] for o in outs])
+    return np.stack([o[0][-1] for o in outs])
+
+
+OBS_PARTS = [('xy', 0, 2), ('z', 2, 3), ('quat', 3, 7), ('joints', 7, 15), ('lin vel', 15, 18),
+             ('ang vel', 18, 21), ('joint vel', 21, 29)]
+
+
+def diagnose(obs, c_traj, c_touch, floor_traj, label):
+    """Per parity start: |MJX - C| after steps 1, 5, 10, ..., the first step above 1e-3, the
+    part of the state the final error sits in, the C engine's own 1e-6 spread, wall touches."""
+    err = np.abs(np.transpose(np.asarray(obs), (1, 0, 2)) - c_traj).max(-1)  # [P, T]
+    t_n = err.shape[1]
+    marks = sorted({1, 5, 10, 15, t_n} & set(range(1, t_n + 1)))
+    rows = []
+    for i in range(err.shape[0]):
+        final = np.abs(np.asarray(obs)[-1, i] - c_traj[i, -1])
+        part = next(n for n, lo, hi in OBS_PARTS if lo <= int(final.argmax()) < hi)
+        above = np.nonzero(err[i] > 1e-3)[0]
+        rows.append([i] + [f'{err[i, t - 1]:.1e}' for t in marks]
+                    + [int(above[0]) + 1 if len(above) else '-', part, f'{floor_traj[i].max():.1e}',
+                       ''.join('x' if c else '.' for c in c_touch[i])])
+    table(f'ant parity per start, {label}: |MJX - C| max over the state after step t',
+          ['start'] + [f't={t}' for t in marks] + ['first > 1e-3', 'final worst part', 'C vs C (1e-6)',
+                                                   'C wall touch per step'], rows, 'bench_ant_diagnose.md')
 
 
 def make_run(env, parity_envs):
@@ -84,7 +111,10 @@ def main():
     p.add_argument('--parity-envs', type=int, default=16)
     p.add_argument('--parity-steps', type=int, default=20)
     p.add_argument('--ogbench-steps', type=int, default=2000, help='0: skip the baseline')
+    p.add_argument('--diagnose', action='store_true',
+                   help='also print, per parity start, the error along the 20 steps (first layout x walls x solver)')
     a = p.parse_args()
+    diagnosed = False
     rows = []
     for layout in a.layouts:
         maze = mazes.load_maze(layout)
@@ -104,9 +134,12 @@ def main():
         t_par = min(a.parity_steps, a.steps)
         par_q, par_v, _ = ant.near_wall_starts(maze, qpos0, rng, n_par, offset=(1.2, 1.6))
         acts_all = rng.uniform(-1, 1, (a.steps, max(a.batch), 8)).astype(np.float32)
-        c_final = c_reference(maze, par_q, par_v, acts_all[:t_par, :n_par].transpose(1, 0, 2))
-        c_pert = c_reference(maze, par_q, par_v, acts_all[:t_par, :n_par].transpose(1, 0, 2), perturb=1e-6)
+        par_acts = acts_all[:t_par, :n_par].transpose(1, 0, 2)
+        c_traj, c_touch = c_reference(maze, par_q, par_v, par_acts, full=True)
+        c_pert_traj, _ = c_reference(maze, par_q, par_v, par_acts, perturb=1e-6, full=True)
+        c_final, c_pert = c_traj[:, -1], c_pert_traj[:, -1]
         floor = np.abs(c_pert - c_final).max(-1)
+        floor_traj = np.abs(c_pert_traj - c_traj).max(-1)
         for walls in a.walls:
             for solver, max_con in [(s, c) for s in a.solvers for c in a.max_contacts]:
                 it, ls = (None, None) if solver == 'default' else map(int, solver.split('/'))
@@ -131,6 +164,9 @@ def main():
                     if parity is None:
                         err = np.abs(np.asarray(obs[t_par - 1]) - c_final).max(-1)
                         parity = f'{err.max():.1e} / {np.median(err):.1e}'
+                        if a.diagnose and not diagnosed:
+                            diagnose(obs[:t_par], c_traj, c_touch, floor_traj, f'{layout} {label} batch {b}')
+                            diagnosed = True
                     tps = b * a.steps / best
                     rows.append([layout, label, ncon, b, f'{first - best:.1f}', f'{best:.2f}', f'{tps:,.0f}',
                                  f'{tps / sps:.1f}x' if sps else '-', parity,

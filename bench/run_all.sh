@@ -16,7 +16,7 @@ if [ "${1:-}" = protocol ]; then
 fi
 nvidia-smi --query-gpu=name --format=csv,noheader
 if [ "${1:-}" = ant ]; then
-  run 60 bench/bench_ant.py --layouts medium --batch 1024 --walls local --ogbench-steps 1000 --steps 20
+  run 90 bench/bench_ant.py --layouts medium --batch 1024 --walls local --ogbench-steps 1000 --steps 20 --diagnose
   run 150 bench/bench_collect.py --dataset antmaze-large-navigate --walls local --ogbench-steps 1000 --repeats 1
   run 200 bench/bench_oracle.py --layouts large giant --episodes 50
   exit
@@ -28,5 +28,5 @@ if [ "${1:-}" = ant-train ]; then
 fi
 run 120 bench/bench_collect.py --walls local --repeats 1 --ogbench-steps 5000
 run 240 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 200 --configs float32:1 float32:8 bfloat16:8
-run 100 bench/bench_eval.py --seeds 1
+run 300 bench/bench_eval.py --seeds 1 --variants trainer agent zero unroll
 run 90 bench/profile_train.py --agent pi-hiql --seeds 8 --dtype bfloat16 --chunk 100
