@@ -5,17 +5,25 @@
 The dataset is generated once on the device (the MJX collector with the shipped expert,
 timed: the 1M-transition collection figure) and shared by both agents. The agents then
 train in alternating chunks of `--chunk` scanned, seed-vmapped updates until the budget
-is spent, so both end at the same number of updates; then each is evaluated (5 tasks x
+is spent, so both end at the same number of updates; then they are evaluated (5 tasks x
 --eval-episodes episodes per seed, 1000 steps, in MJX). Rows are written to $OUT after
 every phase, so a run cut short still leaves its collection and training figures.
+
+Compile time is hidden where the program allows: the agents' training chunks compile in
+parallel threads, and the evaluation compiles in a thread while the agents train. Agents
+with the same networks (HIQL and Pi-HIQL differ only in their loss) are evaluated as one
+program: their parameters stacked along the seed axis, one rollout of every episode of
+both, one compile instead of two.
 """
 
 import argparse
+import concurrent.futures
 import json
 import os
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from bench.common import table
@@ -31,6 +39,35 @@ def _save(name, obj):
         with open(tmp, 'w') as f:
             json.dump(obj, f, indent=1)
         os.replace(tmp, os.path.join(out, name))
+
+
+def abstract(tree):
+    """ShapeDtypeStructs (with shardings) of a pytree of arrays, for ahead-of-time compiles."""
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), tree)
+
+
+def aot(fn, *args):
+    """(compiled fn, compile seconds) of jitted fn for args (arrays or ShapeDtypeStructs)."""
+    t0 = time.perf_counter()
+    return fn.lower(*args).compile(), time.perf_counter() - t0
+
+
+def evaluation_states(states):
+    """{agent: states} -> one TrainState stack of every agent's seeds (agents in dict order)
+    for a single evaluation program, or None when the agents' policies differ in structure.
+    The policy reads only the parameters and the (static) networks, so the optimiser state
+    is dropped and the first agent's static fields stand for all."""
+    first = next(iter(states.values())).agent
+    same = all(type(s.agent) is type(first) and s.agent.nets == first.nets
+               and s.agent.config.rep_dim == first.config.rep_dim for s in states.values())
+    if not same:
+        return None
+    trees = [s.replace(agent=s.agent.replace(opt_state=None, config=first.config, nets=first.nets))
+             for s in states.values()]
+    try:
+        return jax.tree.map(lambda *xs: jnp.concatenate(xs), *trees)
+    except ValueError:  # pytree structures differ (e.g. one agent carries wall geometry)
+        return None
 
 
 def main():
@@ -71,15 +108,29 @@ def main():
     _save('antmaze_train.json', log)
 
     keys = seed_keys(tr0.cfg)
-    states, comp = {}, {}
-    for ag, tr in trainers.items():
-        t0 = time.perf_counter()
-        s = tr.init(keys, tr.geometry(dataset))
-        s, m = jax.block_until_ready(tr.run_chunk(s, dataset))  # compiles
-        comp[ag] = time.perf_counter() - t0
-        states[ag] = s
-        print(f'{ag}: init + first chunk (compile) {comp[ag]:.0f} s; {dict((k, float(np.mean(v))) for k, v in m.items())}',
-              flush=True)
+    states = {ag: jax.block_until_ready(tr.init(keys, tr.geometry(dataset))) for ag, tr in trainers.items()}
+    pool = concurrent.futures.ThreadPoolExecutor(max(len(trainers), 1))
+    t0 = time.perf_counter()
+    futures = {ag: pool.submit(aot, tr.run_chunk, abstract(states[ag]), abstract(dataset))
+               for ag, tr in trainers.items()}
+    chunk_fn, comp = {}, {}
+    for ag, fut in futures.items():
+        chunk_fn[ag], comp[ag] = fut.result()
+    t_par = time.perf_counter() - t0
+    print('training chunks compiled in parallel in {:.0f} s ({})'.format(
+        t_par, ', '.join(f'{ag} {c:.0f} s' for ag, c in comp.items())), flush=True)
+    for ag in trainers:
+        states[ag], m = jax.block_until_ready(chunk_fn[ag](states[ag], dataset))
+        print(f'{ag}: first chunk {dict((k, float(np.mean(v))) for k, v in m.items())}', flush=True)
+    log['compile_parallel_s'] = t_par
+    # The evaluation compiles while the agents train.
+    joint = evaluation_states(states)
+    ev_keys = eval_keys(keys, 0)
+    if joint is not None:
+        ev_future = pool.submit(aot, tr0.evaluate, abstract(joint), abstract(jnp.concatenate([ev_keys] * len(states))))
+    else:
+        ev_future = {ag: pool.submit(aot, tr.evaluate, abstract(states[ag]), abstract(ev_keys))
+                     for ag, tr in trainers.items()}
     steps = a.chunk
     train_s = {ag: 0.0 for ag in trainers}
     last = {}
@@ -87,7 +138,7 @@ def main():
     while steps + a.chunk <= a.max_steps and time.perf_counter() - t_start < a.time_budget_s:
         for ag, tr in trainers.items():
             t0 = time.perf_counter()
-            states[ag], m = jax.block_until_ready(tr.run_chunk(states[ag], dataset))
+            states[ag], m = jax.block_until_ready(chunk_fn[ag](states[ag], dataset))
             train_s[ag] += time.perf_counter() - t0
             last[ag] = {k: float(np.mean(v)) for k, v in m.items()}
             if last[ag]['nonfinite']:
@@ -101,11 +152,29 @@ def main():
 
     rows = []
     log['eval'] = {}
-    for ag, tr in trainers.items():
-        t0 = time.perf_counter()
-        ev = jax.block_until_ready(tr.evaluate(states[ag], eval_keys(keys, steps)))
+    ev_keys = eval_keys(keys, steps)
+    t0 = time.perf_counter()
+    if joint is not None:
+        ev_fn, ev_comp = ev_future.result()
+        t_wait = time.perf_counter() - t0
+        joint = evaluation_states(states)
+        ev = jax.block_until_ready(ev_fn(joint, jnp.concatenate([ev_keys] * len(states))))
+        per_task_all = np.asarray(ev['per_task']).reshape(len(states), a.seeds, -1)  # [A, S, T]
         t_ev = time.perf_counter() - t0
-        per_task = np.asarray(ev['per_task'])  # [S, T]
+        results = {ag: (per_task_all[i], t_ev) for i, ag in enumerate(states)}
+        log['eval_program'] = dict(joint=True, compile_s=ev_comp, wait_s=t_wait, run_s=t_ev - t_wait)
+        print(f'joint evaluation of {", ".join(states)}: compile {ev_comp:.0f} s (in the background), '
+              f'waited {t_wait:.0f} s, rollout {t_ev - t_wait:.0f} s', flush=True)
+    else:
+        results = {}
+        for ag in trainers:
+            t1 = time.perf_counter()
+            ev_fn, _ = ev_future[ag].result()
+            ev = jax.block_until_ready(ev_fn(states[ag], ev_keys))
+            results[ag] = (np.asarray(ev['per_task']), time.perf_counter() - t1)
+        log['eval_program'] = dict(joint=False)
+    for ag in trainers:
+        per_task, t_ev = results[ag]  # [S, T]
         per_seed = per_task.mean(-1)
         log['eval'][ag] = dict(per_task=per_task.tolist(), eval_s=t_ev)
         _save('antmaze_train.json', log)
@@ -116,7 +185,7 @@ def main():
     table(f'{a.env} on {dev}: dataset {n_tr:,} transitions collected in {t_run:.1f} s; both agents '
           f'{steps:,} updates ({a.dtype}), eval {a.eval_episodes} episodes x 5 tasks per seed',
           ['agent', 'seeds', 'updates', 'seed-upd/s', 'success % (mean +- std over seeds)', 'per task %',
-           'eval s (incl. compile)'], rows, f'antmaze_train_{a.env}.md')
+           'eval s (after training)'], rows, f'antmaze_train_{a.env}.md')
 
 
 if __name__ == '__main__':

@@ -3,6 +3,7 @@
 # On the device machine (after the wheel install line of ../shared/device/wheelhouse.sh):
 #   bash bench/run_all.sh            # collect, train, eval, a kernel profile of training: ~7 min on an H100
 #   bash bench/run_all.sh protocol   # the full protocol, as many updates as PROTOCOL_STEPS says
+#   bash bench/run_all.sh eval       # evaluation split into its parts (seed vmap, policy, physics, unrolled substeps): ~5 min
 #   bash bench/run_all.sh ant        # ant parity (float32 matmuls), 1M ant collection, expert + oracle success
 #   bash bench/run_all.sh ant-train  # HIQL beside Pi-HIQL on antmaze-large-navigate (ENV=... for another), 4 seeds
 set -u
@@ -21,12 +22,17 @@ if [ "${1:-}" = ant ]; then
   run 200 bench/bench_oracle.py --layouts large giant --episodes 50
   exit
 fi
+if [ "${1:-}" = eval ]; then
+  run 420 bench/bench_eval.py --seeds 1 --variants trainer agent zero unroll
+  exit
+fi
 if [ "${1:-}" = ant-train ]; then
-  # collection ~1 min, compiles ~2 min, two evaluations ~2 min: the rest of the call trains
-  run 570 bench/antmaze_train.py --env "${ENV:-antmaze-large-navigate}" --seeds 4 --time-budget-s "${BUDGET:-220}"
+  # collection ~70 s, the two training compiles in parallel ~30 s, one joint evaluation (its
+  # compile hidden behind training) ~60 s: the rest of the call trains
+  run 570 bench/antmaze_train.py --env "${ENV:-antmaze-large-navigate}" --seeds 4 --time-budget-s "${BUDGET:-300}"
   exit
 fi
 run 120 bench/bench_collect.py --walls local --repeats 1 --ogbench-steps 5000
 run 240 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 200 --configs float32:1 float32:8 bfloat16:8
-run 300 bench/bench_eval.py --seeds 1 --variants trainer agent zero unroll
+run 100 bench/bench_eval.py --seeds 1
 run 90 bench/profile_train.py --agent pi-hiql --seeds 8 --dtype bfloat16 --chunk 100

@@ -158,8 +158,10 @@ class Gaussian(flax.struct.PyTreeNode):
         return self.mean
 
     def sample(self, key, temperature=1.0):
-        """mean + temperature * std * eps; temperature 0 gives the mode (key may then be None)."""
-        if key is None:
+        """mean + temperature * std * eps; temperature 0 gives the mode (key may then be None).
+        A Python 0 draws no noise at all: evaluation rollouts then generate no random
+        numbers for the policy (mean + 0 * std * eps is the mean exactly)."""
+        if key is None or (isinstance(temperature, (int, float)) and temperature == 0):
             return self.mean
         eps = jax.random.normal(key, self.mean.shape, self.mean.dtype)
         return self.mean + temperature * jnp.exp(self.log_std) * eps

@@ -75,6 +75,10 @@ def test_gaussian():
     x = np.array([[0.0, 0.0], [1.0, 1.0]])
     np.testing.assert_allclose(dist.log_prob(jnp.array(x)), np_log_normal(x, np.asarray(mean)), rtol=1e-6)
     np.testing.assert_array_equal(dist.sample(jax.random.PRNGKey(0), 0.0), mean)
+    # A Python 0 draws no noise (evaluation rollouts); a traced 0 draws it and scales it to 0.
+    assert 'random_bits' not in str(jax.make_jaxpr(lambda k: dist.sample(k, 0.0))(jax.random.PRNGKey(0)))
+    assert 'random_bits' in str(jax.make_jaxpr(dist.sample)(jax.random.PRNGKey(0), 0.0))
+    np.testing.assert_array_equal(jax.jit(dist.sample)(jax.random.PRNGKey(0), 0.0), mean)
     s = dist.sample(jax.random.PRNGKey(0), 1.0)
     assert s.shape == mean.shape and not np.allclose(s, mean)
 
