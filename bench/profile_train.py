@@ -6,8 +6,8 @@ Runs `Trainer.run_chunk` (the same scanned, seed-vmapped program `train.py` runs
 compile and warm up, then once under `jax.profiler.trace`, and sums the device events of
 the trace by kernel name. Printed per update: wall time, device busy time (the union of
 kernel intervals, so idle gaps between launches show as wall - busy), kernel launches,
-and the top kernels by time. The trace itself is kept under $OUT (or bench/out) for
-TensorBoard / Perfetto.
+and the top kernels by time. With --trace-dir the trace itself is kept for TensorBoard /
+Perfetto.
 """
 
 import argparse
@@ -17,6 +17,7 @@ import glob
 import gzip
 import json
 import os
+import tempfile
 import time
 
 import jax
@@ -81,6 +82,7 @@ def main():
     p.add_argument('--batch-size', type=int, default=1024)
     p.add_argument('--num-episodes', type=int, default=100, help='episodes of the in-memory dataset')
     p.add_argument('--top', type=int, default=25)
+    p.add_argument('--trace-dir', default=None, help='keep the profiler trace here (default: a temporary folder)')
     a = p.parse_args()
     out = os.environ.get('OUT') or 'bench/out'
     os.makedirs(out, exist_ok=True)
@@ -92,7 +94,9 @@ def main():
     for _ in range(2):  # compile, then one warm chunk
         st, _ = tr.run_chunk(st, ds)
         jax.block_until_ready(st)
-    trace_dir = os.path.join(out, 'trace_train')
+    # The profiler writes a deep tree of files; the device tool brings back only a few, so
+    # the trace stays outside $OUT unless --trace-dir says where to keep it.
+    trace_dir = a.trace_dir or tempfile.mkdtemp(prefix='trace_train_')
     with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
         t0 = time.perf_counter()
         st, _ = tr.run_chunk(st, ds)
