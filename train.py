@@ -25,6 +25,8 @@ def main(argv=None):
         res = train_run(cfg)
     except (ValueError, FileNotFoundError, FileExistsError) as e:
         sys.exit(f'error: {e}')
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the run directory says how to resume
+        sys.exit(130)
     print(f"{res['env']} {res['agent']}: success {100 * res['success_mean']:.1f} +- {100 * res['success_std']:.1f} % "
           f"over {res['seeds']} seed(s) at step {res['step']} -> {res['config']['run_dir']}/results.json")
 

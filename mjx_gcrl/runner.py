@@ -3,16 +3,24 @@
 Run directory layout: config.json, metrics.csv (one row per chunk and seed), eval.csv (one
 row per evaluation and seed), tb/ (TensorBoard events, seed means), checkpoints/ (orbax),
 results.json (final success per task: mean and std over seeds, with the config).
+Interrupting a run (Ctrl-C, or SIGTERM from a scheduler) takes effect within a fraction of a
+second, even while the device is busy: the loop polls the chunk in flight instead of
+blocking on it. The state after the last completed chunk is then checkpointed (if the last
+checkpoint is older), so `train.py --resume` continues from there, with the same numbers as
+an uninterrupted run.
 With several hosts (train.py --distributed) every process runs this loop on its share of
 the devices and process 0 alone writes the files (checkpoints are written by all, via orbax).
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
 import os
+import signal
+import threading
 import time
 
 import jax
@@ -26,6 +34,30 @@ from mjx_gcrl.trainer import eval_keys, seed_keys, trainer_for
 
 class TrainingError(RuntimeError):
     """Training cannot continue (e.g. non-finite losses); the last checkpoint is kept."""
+
+
+def _wait(tree, poll_s: float = 0.05):
+    """Block until every array of `tree` is computed, in short sleeps: a signal (Ctrl-C)
+    is handled within `poll_s`, where a blocking wait would hold it until the device is done."""
+    leaves = [x for x in jax.tree.leaves(tree) if isinstance(x, jax.Array)]
+    while not all(x.is_ready() for x in leaves):
+        time.sleep(poll_s)
+    return tree
+
+
+@contextlib.contextmanager
+def _sigterm_interrupts():
+    """SIGTERM raises KeyboardInterrupt inside the block, as Ctrl-C does (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f'signal {signum}')
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _writes() -> bool:
@@ -132,33 +164,43 @@ def train_run(cfg: TrainConfig, log=print) -> dict:
     bar = _progress(cfg, step)
     t0, summary = time.perf_counter(), None
     metric_names = None
-    while step < cfg.train_steps:
-        states, metrics = tr.run_chunk(states, ds)
-        metrics = sharding.to_host(metrics)
-        step += tr.chunk
-        if int(np.sum(metrics['nonfinite'])):
-            raise TrainingError(f'non-finite losses in the chunk ending at step {step} (seeds '
-                                f'{np.nonzero(metrics["nonfinite"])[0].tolist()}); nothing of this chunk was saved, '
-                                f'the last checkpoint ({ckpt.latest_step()}) is intact in {run_dir}/checkpoints. '
-                                'Lower the learning rate or check the dataset.')
-        metric_names = metric_names or sorted(k for k in metrics if k != 'nonfinite')
-        _append_rows(os.path.join(run_dir, 'metrics.csv'), ['step', 'seed'] + metric_names,
-                     [[step, cfg.seed + s] + [f'{float(metrics[k][s]):.6g}' for k in metric_names]
-                      for s in range(cfg.seeds)])
-        for k in metric_names:
-            tb and tb.add_scalar(k, float(np.mean(metrics[k])), step)
-        if step % cfg.eval_interval == 0 or step == cfg.train_steps:
-            ev = sharding.to_host(tr.evaluate(states, eval_keys(keys, step)))
-            summary = summarize(cfg, ev, step, tr.env.num_tasks)
-            _append_rows(os.path.join(run_dir, 'eval.csv'),
-                         ['step', 'seed', 'success'] + [f'task{t + 1}' for t in range(tr.env.num_tasks)],
-                         [[step, cfg.seed + s, f'{float(ev["success"][s]):.4f}']
-                          + [f'{float(x):.4f}' for x in ev['per_task'][s]] for s in range(cfg.seeds)])
-            tb and tb.add_scalar('eval/success', summary['success_mean'], step)
-            ckpt.save(step, states)
-            log(f'step {step}: success {100 * summary["success_mean"]:.1f} +- {100 * summary["success_std"]:.1f} % '
-                f'({time.perf_counter() - t0:.0f} s)')
-        bar and bar.update(tr.chunk)
+    done = (step, states)  # (step, state) up to which every file is written
+    try:
+        with _sigterm_interrupts():
+            while step < cfg.train_steps:
+                states, metrics = _wait(tr.run_chunk(states, ds))
+                metrics = sharding.to_host(metrics)
+                step += tr.chunk
+                if int(np.sum(metrics['nonfinite'])):
+                    raise TrainingError(
+                        f'non-finite losses in the chunk ending at step {step} (seeds '
+                        f'{np.nonzero(metrics["nonfinite"])[0].tolist()}); nothing of this chunk was saved, '
+                        f'the last checkpoint ({ckpt.latest_step()}) is intact in {run_dir}/checkpoints. '
+                        'Lower the learning rate or check the dataset.')
+                metric_names = metric_names or sorted(k for k in metrics if k != 'nonfinite')
+                _append_rows(os.path.join(run_dir, 'metrics.csv'), ['step', 'seed'] + metric_names,
+                             [[step, cfg.seed + s] + [f'{float(metrics[k][s]):.6g}' for k in metric_names]
+                              for s in range(cfg.seeds)])
+                for k in metric_names:
+                    tb and tb.add_scalar(k, float(np.mean(metrics[k])), step)
+                if step % cfg.eval_interval == 0 or step == cfg.train_steps:
+                    ev = sharding.to_host(_wait(tr.evaluate(states, eval_keys(keys, step))))
+                    summary = summarize(cfg, ev, step, tr.env.num_tasks)
+                    _append_rows(os.path.join(run_dir, 'eval.csv'),
+                                 ['step', 'seed', 'success'] + [f'task{t + 1}' for t in range(tr.env.num_tasks)],
+                                 [[step, cfg.seed + s, f'{float(ev["success"][s]):.4f}']
+                                  + [f'{float(x):.4f}' for x in ev['per_task'][s]] for s in range(cfg.seeds)])
+                    tb and tb.add_scalar('eval/success', summary['success_mean'], step)
+                    ckpt.save(step, states)
+                    log(f'step {step}: success {100 * summary["success_mean"]:.1f} +- '
+                        f'{100 * summary["success_std"]:.1f} % ({time.perf_counter() - t0:.0f} s)')
+                bar and bar.update(tr.chunk)
+                done = (step, states)  # every file is written up to here
+    except KeyboardInterrupt:
+        bar and bar.close()
+        tb and tb.close()
+        _checkpoint_on_interrupt(ckpt, done, run_dir, log)
+        raise
     bar and bar.close()
     tb and tb.close()
     ckpt.close()
@@ -167,6 +209,19 @@ def train_run(cfg: TrainConfig, log=print) -> dict:
     summary['wall_clock_s'] = round(time.perf_counter() - t0, 1)
     atomic_write(os.path.join(run_dir, 'results.json'), json.dumps(summary, indent=1))
     return summary
+
+
+def _checkpoint_on_interrupt(ckpt: Checkpoints, done, run_dir: str, log) -> None:
+    """Save the state after the last completed chunk unless a checkpoint already holds it.
+    Not with several processes: orbax saves are collective, and a signal reaches one host."""
+    step, states = done
+    latest = ckpt.latest_step()
+    if step > (latest if latest is not None else 0) and jax.process_count() == 1:
+        ckpt.save(step, states)
+        latest = step
+    ckpt.close()
+    where = f'the checkpoint at step {latest}' if latest is not None else 'no checkpoint (nothing completed)'
+    log(f'interrupted: {run_dir} holds {where}; continue with: python train.py --resume {run_dir}')
 
 
 def _tensorboard(run_dir):

@@ -94,6 +94,43 @@ def test_resume_gives_the_same_numbers(small_cfg, tmp_path, monkeypatch):
         runner.train_run(dataclasses.replace(small_cfg, run_dir=cut), log=lambda *_: None)
 
 
+def test_interrupt_mid_chunk_saves_the_last_completed_chunk(small_cfg, tmp_path, monkeypatch):
+    """SIGTERM while the third chunk runs: no evaluation checkpoint exists yet, so the state
+    after chunk 2 is checkpointed on the way out, and resuming from it gives the numbers of
+    an uninterrupted run."""
+    import signal
+    cfg = dataclasses.replace(small_cfg, train_steps=40, eval_interval=40, log_interval=10)
+    full = runner.train_run(dataclasses.replace(cfg, run_dir=str(tmp_path / 'full')), log=lambda *_: None)
+
+    real_wait, calls, said = runner._wait, [], []
+    def wait_then_signal(tree, poll_s=0.05):
+        calls.append(1)
+        if len(calls) == 3:  # the third chunk is in flight
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real_wait(tree, poll_s)
+    monkeypatch.setattr(runner, '_wait', wait_then_signal)
+    cut = str(tmp_path / 'cut')
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(KeyboardInterrupt):
+        runner.train_run(dataclasses.replace(cfg, run_dir=cut), log=said.append)
+    monkeypatch.setattr(runner, '_wait', real_wait)
+    assert len(calls) == 3 and signal.getsignal(signal.SIGTERM) is before  # the handler is put back
+    assert checkpoint.Checkpoints(os.path.join(cut, 'checkpoints')).latest_step() == 20
+    assert f'--resume {cut}' in said[-1] and 'step 20' in said[-1]
+    assert not os.path.exists(os.path.join(cut, 'eval.csv'))  # no evaluation was reached
+
+    resumed = runner.train_run(TrainConfig(resume=cut, progress=False), log=lambda *_: None)
+    assert resumed['per_seed'] == full['per_seed'] and resumed['step'] == 40
+    read = lambda d, f: open(os.path.join(d, f)).read()  # noqa: E731
+    assert read(cut, 'metrics.csv') == read(str(tmp_path / 'full'), 'metrics.csv')
+    assert read(cut, 'eval.csv') == read(str(tmp_path / 'full'), 'eval.csv')
+
+
+def test_wait_returns_when_ready():
+    x = jax.numpy.arange(3.0) * 2
+    assert runner._wait({'a': x, 'b': 1}) == {'a': x, 'b': 1}
+
+
 @pytest.mark.parametrize('over,msg', [
     (dict(agent='sac'), 'unknown agent .*available: .*pi-hiql'),
     (dict(env='pointmaze-huge-navigate'), 'unknown env/dataset .*pointmaze-medium-navigate'),
