@@ -31,6 +31,10 @@ class TrainConfig:
     """Evaluation episode length; default the env's (1000 for point mazes)."""
     log_interval: int = 5_000
     """Updates per compiled chunk; metrics are averaged and written once per chunk."""
+    checkpoint_interval_s: float = 600.0
+    """Also checkpoint after a chunk when this many seconds have passed since the last
+    checkpoint, so a killed run loses at most about this much; 0: only at evaluations.
+    Single-process runs only (hosts would disagree on the clock; orbax saves are collective)."""
     batch_size: int = 1024
     """Transitions per update."""
     dataset_dir: str = 'datasets'
@@ -98,6 +102,9 @@ def check(cfg: TrainConfig) -> TrainConfig:
                          f'({chunk_steps(cfg)})')
     if cfg.discount is not None and not 0 < cfg.discount < 1:
         raise ValueError(f'discount must be in (0, 1), got {cfg.discount}')
+    if not 0 <= cfg.checkpoint_interval_s < float('inf'):
+        raise ValueError(f'checkpoint_interval_s must be >= 0 seconds (0: only at evaluations), '
+                         f'got {cfg.checkpoint_interval_s}')
     sharding.mesh_size(cfg.devices, cfg.seeds)  # the devices exist and split the seeds evenly
     presets(cfg)  # builds and checks the agent and sampler configs
     return cfg

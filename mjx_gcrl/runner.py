@@ -3,7 +3,8 @@
 Run directory layout: config.json, metrics.csv (one row per chunk and seed), eval.csv (one
 row per evaluation and seed), tb/ (TensorBoard events, seed means), checkpoints/ (orbax),
 results.json (final success per task: mean and std over seeds, with the config).
-Interrupting a run (Ctrl-C, or SIGTERM from a scheduler) takes effect within a fraction of a
+Checkpoints are written at every evaluation and, between them, after the first chunk that
+ends `checkpoint_interval_s` after the last one. Interrupting a run (Ctrl-C, or SIGTERM from a scheduler) takes effect within a fraction of a
 second, even while the device is busy: the loop polls the chunk in flight instead of
 blocking on it. The state after the last completed chunk is then checkpointed (if the last
 checkpoint is older), so `train.py --resume` continues from there, with the same numbers as
@@ -165,6 +166,8 @@ def train_run(cfg: TrainConfig, log=print) -> dict:
     t0, summary = time.perf_counter(), None
     metric_names = None
     done = (step, states)  # (step, state) up to which every file is written
+    last_save = time.perf_counter()
+    timed_saves = cfg.checkpoint_interval_s > 0 and jax.process_count() == 1
     try:
         with _sigterm_interrupts():
             while step < cfg.train_steps:
@@ -192,8 +195,12 @@ def train_run(cfg: TrainConfig, log=print) -> dict:
                                   + [f'{float(x):.4f}' for x in ev['per_task'][s]] for s in range(cfg.seeds)])
                     tb and tb.add_scalar('eval/success', summary['success_mean'], step)
                     ckpt.save(step, states)
+                    last_save = time.perf_counter()
                     log(f'step {step}: success {100 * summary["success_mean"]:.1f} +- '
                         f'{100 * summary["success_std"]:.1f} % ({time.perf_counter() - t0:.0f} s)')
+                elif timed_saves and time.perf_counter() - last_save >= cfg.checkpoint_interval_s:
+                    ckpt.save(step, states)
+                    last_save = time.perf_counter()
                 bar and bar.update(tr.chunk)
                 done = (step, states)  # every file is written up to here
     except KeyboardInterrupt:

@@ -99,7 +99,7 @@ def test_interrupt_mid_chunk_saves_the_last_completed_chunk(small_cfg, tmp_path,
     after chunk 2 is checkpointed on the way out, and resuming from it gives the numbers of
     an uninterrupted run."""
     import signal
-    cfg = dataclasses.replace(small_cfg, train_steps=40, eval_interval=40, log_interval=10)
+    cfg = dataclasses.replace(small_cfg, train_steps=40, eval_interval=40, log_interval=10, checkpoint_interval_s=0)
     full = runner.train_run(dataclasses.replace(cfg, run_dir=str(tmp_path / 'full')), log=lambda *_: None)
 
     real_wait, calls, said = runner._wait, [], []
@@ -126,6 +126,15 @@ def test_interrupt_mid_chunk_saves_the_last_completed_chunk(small_cfg, tmp_path,
     assert read(cut, 'eval.csv') == read(str(tmp_path / 'full'), 'eval.csv')
 
 
+def test_timed_checkpoints_between_evaluations(small_cfg, tmp_path):
+    """checkpoint_interval_s: a chunk that ends that long after the last save saves too."""
+    cfg = dataclasses.replace(small_cfg, train_steps=30, eval_interval=30, log_interval=10,
+                              checkpoint_interval_s=1e-6, run_dir=str(tmp_path / 'run'))
+    runner.train_run(cfg, log=lambda *_: None)
+    ckpt = checkpoint.Checkpoints(os.path.join(cfg.run_dir, 'checkpoints'))
+    assert list(ckpt.manager.all_steps()) == [20, 30]  # 10 and 20 timed, 30 the evaluation; 2 kept
+
+
 def test_wait_returns_when_ready():
     x = jax.numpy.arange(3.0) * 2
     assert runner._wait({'a': x, 'b': 1}) == {'a': x, 'b': 1}
@@ -137,6 +146,7 @@ def test_wait_returns_when_ready():
     (dict(train_steps=1001, log_interval=100, eval_interval=100), 'multiple'),
     (dict(seeds=0), 'seeds must be'),
     (dict(discount=1.5), 'discount'),
+    (dict(checkpoint_interval_s=-1.0), 'checkpoint_interval_s'),
 ])
 def test_bad_configs_are_refused(over, msg):
     with pytest.raises(ValueError, match=msg):
