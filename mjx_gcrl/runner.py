@@ -4,11 +4,11 @@ Run directory layout: config.json, metrics.csv (one row per chunk and seed), eva
 row per evaluation and seed), tb/ (TensorBoard events, seed means), checkpoints/ (orbax),
 results.json (final success per task: mean and std over seeds, with the config).
 Checkpoints are written at every evaluation and, between them, after the first chunk that
-ends `checkpoint_interval_s` after the last one. Interrupting a run (Ctrl-C, or SIGTERM from a scheduler) takes effect within a fraction of a
-second, even while the device is busy: the loop polls the chunk in flight instead of
-blocking on it. The state after the last completed chunk is then checkpointed (if the last
-checkpoint is older), so `train.py --resume` continues from there, with the same numbers as
-an uninterrupted run.
+ends `checkpoint_interval_s` after the last one. Interrupting a run (Ctrl-C, or SIGTERM
+from a scheduler) takes effect within a fraction of a second, even while the device is
+busy: the loop polls the chunk in flight instead of blocking on it. The state after the
+last completed chunk is then checkpointed (if the last checkpoint is older), so
+`train.py --resume` continues from there, with the same numbers as an uninterrupted run.
 With several hosts (train.py --distributed) every process runs this loop on its share of
 the devices and process 0 alone writes the files (checkpoints are written by all, via orbax).
 """
@@ -37,7 +37,7 @@ class TrainingError(RuntimeError):
     """Training cannot continue (e.g. non-finite losses); the last checkpoint is kept."""
 
 
-def _wait(tree, poll_s: float = 0.05):
+def _wait(tree, poll_s: float = 0.01):
     """Block until every array of `tree` is computed, in short sleeps: a signal (Ctrl-C)
     is handled within `poll_s`, where a blocking wait would hold it until the device is done."""
     leaves = [x for x in jax.tree.leaves(tree) if isinstance(x, jax.Array)]

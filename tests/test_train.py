@@ -103,7 +103,7 @@ def test_interrupt_mid_chunk_saves_the_last_completed_chunk(small_cfg, tmp_path,
     full = runner.train_run(dataclasses.replace(cfg, run_dir=str(tmp_path / 'full')), log=lambda *_: None)
 
     real_wait, calls, said = runner._wait, [], []
-    def wait_then_signal(tree, poll_s=0.05):
+    def wait_then_signal(tree, poll_s=0.01):
         calls.append(1)
         if len(calls) == 3:  # the third chunk is in flight
             os.kill(os.getpid(), signal.SIGTERM)
