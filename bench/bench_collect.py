@@ -46,12 +46,14 @@ def main():
     p.add_argument('--steps', type=int, default=None, help='override the episode length (time scales linearly)')
     p.add_argument('--solvers', nargs='+', default=['default'],
                    help="MJX solver budgets 'iterations:ls_iterations' ('default': the body's; OGBench's XML: 100:50)")
+    p.add_argument('--solver-loops', nargs='+', default=['while'], choices=['while', 'scan'],
+                   help="EnvConfig.solver_loop: MJX's while loop, or a fixed-trip masked scan (same results)")
     a = p.parse_args()
     recipe = collect.load_recipe(a.dataset)
     if a.steps:
         recipe = dataclasses.replace(recipe, episode_steps=a.steps)
     n = a.episodes or recipe.num_episodes
-    rows = []
+    rows, sps = [], None
     if a.ogbench_steps:
         try:
             sps = ogbench_steps_per_s(recipe.body, recipe.maze, a.ogbench_steps)
@@ -60,15 +62,17 @@ def main():
         except (ImportError, ModuleNotFoundError, OSError) as e:
             print(f'ogbench baseline unavailable: {e}', flush=True)
             sps = None
-    for walls, integ, unroll, solver in itertools.product(a.walls, a.integrators, a.unroll, a.solvers):
+    for walls, integ, unroll, solver, loop in itertools.product(a.walls, a.integrators, a.unroll, a.solvers,
+                                                                a.solver_loops):
         it, ls = (None, None) if solver == 'default' else map(int, solver.split(':'))
         env = make_env(EnvConfig(body=recipe.body, maze=recipe.maze, walls=walls, integrator=integ, unroll_substeps=bool(unroll),
-                                solver_iterations=it, ls_iterations=ls))
+                                solver_iterations=it, ls_iterations=ls, solver_loop=loop))
         fn = jax.jit(collect.make_collect_episodes(env, recipe))
         keys = jax.random.split(jax.random.PRNGKey(0), n)
         first, best, out = timed(fn, keys, repeats=a.repeats)
         tps = n * recipe.episode_steps / best
         name = f'MJX walls={walls} {integ} solver {env.mj_model.opt.iterations}/{env.mj_model.opt.ls_iterations}'
+        name += f' ({loop} loop)' if len(a.solver_loops) > 1 or loop != 'while' else ''
         rows.append([name + (' unrolled' if unroll else ''), len(env.mj_model.geom_bodyid), f'{first - best:.1f}',
                      f'{best:.2f}', f'{tps:,.0f}', f'{tps / sps:.1f}x' if sps else '-'])
         print(rows[-1], flush=True)

@@ -8,10 +8,14 @@ Variants (each its own compiled program, timed on the same device in the same ru
   agent    `evaluate.make_evaluate` with seed 0's policy, no seed vmap
   zero     the same rollout with a zero action: the physics and bookkeeping alone
   unroll   `agent` on an env with `EnvConfig.unroll_substeps` (the 5 substeps unrolled)
+  trainer-scan  `trainer` on an env with `EnvConfig.solver_loop='scan'`
+  scan     `agent` on an env with `EnvConfig.solver_loop='scan'` (no data-dependent loop)
+  zero-scan  `zero` on that env
 `agent - zero` is what the policy costs per rollout; `trainer - agent` what the seed vmap costs.
 """
 
 import argparse
+import copy
 import dataclasses
 
 import jax
@@ -23,7 +27,7 @@ from mjx_gcrl.config import TrainConfig
 from mjx_gcrl.env import make_env
 from mjx_gcrl.trainer import Trainer, eval_keys, seed_keys
 
-VARIANTS = ('trainer', 'agent', 'zero', 'unroll')
+VARIANTS = ('trainer', 'agent', 'zero', 'unroll', 'trainer-scan', 'scan', 'zero-scan')
 
 
 def variant_fn(name, tr, states, episodes):
@@ -31,12 +35,21 @@ def variant_fn(name, tr, states, episodes):
     keys = eval_keys(seed_keys(tr.cfg), 0)
     if name == 'trainer':
         return tr.evaluate, (states, keys)
-    env = tr.env if name != 'unroll' else make_env(dataclasses.replace(tr.env.cfg, unroll_substeps=True))
+    if name == 'trainer-scan':
+        tr = copy.copy(tr)
+        tr.env = make_env(dataclasses.replace(tr.env.cfg, solver_loop='scan'))
+        tr._eval = evaluate.make_evaluate(tr.env, episodes)
+        return jax.jit(tr._evaluate), (states, keys)
+    env = tr.env
+    if name == 'unroll':
+        env = make_env(dataclasses.replace(tr.env.cfg, unroll_substeps=True))
+    elif name.endswith('scan'):
+        env = make_env(dataclasses.replace(tr.env.cfg, solver_loop='scan'))
     run = evaluate.make_evaluate(env, episodes)
     agent = jax.tree.map(lambda x: x[0], states.agent)
 
     def policy(obs, goal, k):
-        if name == 'zero':
+        if name.startswith('zero'):
             return jnp.zeros(env.act_dim)
         return agent.sample_actions(obs, goal, k, temperature=0.0)
     return jax.jit(lambda k: run(policy, k)), (keys[0],)

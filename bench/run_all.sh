@@ -5,6 +5,7 @@
 #   bash bench/run_all.sh protocol   # the full protocol, as many updates as PROTOCOL_STEPS says
 #   bash bench/run_all.sh eval       # evaluation split into its parts (seed vmap, policy, physics, unrolled substeps): ~5 min
 #   bash bench/run_all.sh ant        # ant parity (float32 matmuls), 1M ant collection, expert + oracle success
+#   bash bench/run_all.sh loops      # MJX's solver while loop against EnvConfig.solver_loop='scan': eval, collect, ant
 #   bash bench/run_all.sh ant-train  # HIQL beside Pi-HIQL on antmaze-large-navigate (ENV=... for another), 4 seeds
 set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
@@ -20,6 +21,14 @@ if [ "${1:-}" = ant ]; then
   run 90 bench/bench_ant.py --layouts medium --batch 1024 --walls local --ogbench-steps 1000 --steps 20 --diagnose
   run 150 bench/bench_collect.py --dataset antmaze-large-navigate --walls local --ogbench-steps 1000 --repeats 1
   run 200 bench/bench_oracle.py --layouts large giant --episodes 50
+  exit
+fi
+if [ "${1:-}" = loops ]; then
+  run 270 bench/bench_eval.py --seeds 1 --variants trainer trainer-scan zero zero-scan
+  run 120 bench/bench_collect.py --walls local --repeats 1 --ogbench-steps 0 --solver-loops while scan
+  run 110 bench/bench_ant.py --layouts medium --batch 1024 --walls local --steps 20 --ogbench-steps 0 \
+      --solver-loops while scan --diagnose
+  rm -f "$OUT"/*.json  # the device tool brings back 8 files at most: the .md tables and bench.log
   exit
 fi
 if [ "${1:-}" = eval ]; then

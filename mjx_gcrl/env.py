@@ -31,7 +31,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from mjx_gcrl import mazes
+from mjx_gcrl import mazes, physics
 from mjx_gcrl.mazes import MAZE_HEIGHT, MAZE_UNIT, Maze
 
 BODIES = ('point', 'ant')
@@ -55,6 +55,12 @@ class EnvConfig:
     """Physics integrator. OGBench uses RK4; Euler is faster but does not match it."""
     unroll_substeps: bool = False
     """Unroll the 5 physics substeps in the graph (longer compile, maybe faster on GPU)."""
+    solver_loop: Literal['while', 'scan'] = 'while'
+    """How MJX's constraint solver iterates (RK4 only for 'scan'). 'while': MJX's own
+    `while_loop`, which stops when every world has converged. 'scan': exactly
+    `solver_iterations` masked iterations (`physics.solve_fixed`), the same results without
+    a loop whose trip count depends on data, which a GPU runs with a device-to-host copy
+    and wait per iteration."""
     solver_iterations: int | None = None
     """Constraint solver iterations in MJX (None: the body's `mjx_solver_iterations`).
     OGBench's XML has 100 with tolerance 1e-8, which float32 never reaches: under vmap
@@ -212,6 +218,8 @@ class MazeEnv:
     def __init__(self, cfg: EnvConfig = EnvConfig(), maze: Maze | None = None):
         self.cfg = cfg
         self.maze = maze if maze is not None else mazes.load_maze(cfg.maze)
+        if cfg.solver_loop == 'scan' and cfg.integrator != 'rk4':
+            raise ValueError("solver_loop='scan' needs integrator='rk4'")
         if cfg.max_contacts and cfg.body == 'point':
             raise ValueError('max_contacts applies to the ant (the point has one contact per wall box)')
         self.mj_model = self.build_model()
@@ -262,6 +270,8 @@ class MazeEnv:
 
     def mjx_step(self, data):
         """One physics step (the ant's follows the C engine: mjx_gcrl/physics.py)."""
+        if self.cfg.solver_loop == 'scan':
+            return physics.step(self.model, data, fixed_solver=True)
         return mjx.step(self.model, data)
 
     def _substeps(self, data):

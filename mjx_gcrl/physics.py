@@ -23,12 +23,14 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 from mujoco import mjx
-from mujoco.mjx._src import collision_driver, collision_primitive, scan
+from mujoco.mjx._src import collision_driver, collision_primitive, scan, sensor
 from mujoco.mjx._src import forward as mjx_forward
 from mujoco.mjx._src import math as mjx_math
-from mujoco.mjx._src.types import GeomType, IntegratorType, JointType
+from mujoco.mjx._src import solver as mjx_solver
+from mujoco.mjx._src.types import DisableBit, GeomType, IntegratorType, JointType, SolverType
 
 _RK4_A = (0.5, 0.5, 1.0)  # the classical tableau's sub-diagonal
 _RK4_B = (1.0 / 6.0, 1.0 / 3.0, 1.0 / 3.0, 1.0 / 6.0)
@@ -66,7 +68,80 @@ def _integrate_pos(m, qpos, qvel):
     return scan.flat(m, fn, 'jqv', 'q', m.jnt_type, qpos, qvel)
 
 
-def rk4(m, d):
+# --- the constraint solver without data-dependent loops ---------------------------------------
+
+
+def solve_fixed(m, d):
+    """MJX's constraint solve (`mjx._src.solver.solve`, Newton or CG) with its `while_loop`
+    replaced by a scan of exactly `m.opt.iterations` masked iterations.
+
+    The results are those of `solve`: an iteration runs only where MJX's own stopping test
+    (iteration count, improvement, gradient) still says go on, and a finished solve's
+    context stays as it is, which is what `while_loop` under vmap does (it keeps stepping
+    until every world is done, and selects). What changes is the program: a while loop
+    whose trip count depends on data makes a GPU copy its predicate to the host and wait,
+    once per iteration; a scan of fixed length does not. The cost: every iteration is
+    computed, even after all worlds have converged."""
+    ctx_cls = mjx_solver.Context
+
+    def go_on(ctx):
+        improvement = mjx_solver._rescale(m, d, ctx.prev_cost - ctx.cost)
+        gradient = mjx_solver._rescale(m, d, mjx_math.norm(ctx.grad))
+        done = ctx.solver_niter >= m.opt.iterations
+        done |= improvement < m.opt.tolerance
+        done |= gradient < m.opt.tolerance
+        return ~done
+
+    def body(ctx):
+        ctx = mjx_solver._linesearch(m, d, ctx)
+        prev_grad, prev_mgrad = ctx.grad, ctx.Mgrad
+        ctx = mjx_solver._update_constraint(m, d, ctx)
+        ctx = mjx_solver._update_gradient(m, d, ctx)
+        if m.opt.solver == SolverType.NEWTON:
+            search = -ctx.Mgrad
+        else:  # Polak-Ribiere, as MJX
+            beta = jnp.dot(ctx.grad, ctx.Mgrad - prev_mgrad)
+            beta = jnp.maximum(0, beta / jnp.maximum(mujoco.mjMINVAL, jnp.dot(prev_grad, prev_mgrad)))
+            search = -ctx.Mgrad + beta * ctx.search
+        return ctx.replace(search=search, solver_niter=ctx.solver_niter + 1)
+
+    qacc = d.qacc_smooth
+    if not m.opt.disableflags & DisableBit.WARMSTART:
+        warm = ctx_cls.create(m, d.replace(qacc=d.qacc_warmstart), grad=False)
+        smooth = ctx_cls.create(m, d.replace(qacc=d.qacc_smooth), grad=False)
+        qacc = jnp.where(warm.cost < smooth.cost, d.qacc_warmstart, d.qacc_smooth)
+    d = d.replace(qacc=qacc)
+    ctx = ctx_cls.create(m, d)
+    if m.opt.iterations == 1:
+        ctx = body(ctx)
+    else:
+        def masked(ctx, _):
+            on = go_on(ctx)
+            return jax.tree.map(lambda new, old: jnp.where(on, new, old), body(ctx), ctx), None
+
+        ctx, _ = jax.lax.scan(masked, ctx, None, length=m.opt.iterations)
+    return d.tree_replace({'qfrc_constraint': ctx.qfrc_constraint, 'qacc': ctx.qacc,
+                           '_impl.efc_force': ctx.efc_force})
+
+
+def forward_fixed(m, d):
+    """`mjx.forward` (JAX backend) with `solve_fixed` as its constraint solver."""
+    d = mjx_forward.fwd_position(m, d)
+    d = sensor.sensor_pos(m, d)
+    d = mjx_forward.fwd_velocity(m, d)
+    d = sensor.sensor_vel(m, d)
+    d = mjx_forward.fwd_actuation(m, d)
+    d = mjx_forward.fwd_acceleration(m, d)
+    if d._impl.efc_J.size == 0:
+        return d.replace(qacc=d.qacc_smooth)
+    d = solve_fixed(m, d)
+    return sensor.sensor_acc(m, d)
+
+
+# --- integration (continued) -------------------------------------------------------------------
+
+
+def rk4(m, d, forward=mjx.forward):
     """One RK4 step as MuJoCo's C engine takes it (mj_step with integrator RK4).
 
     Stage i (a = 0, 1/2, 1/2, 1) moves the positions by h a k_{i-1} and the velocities by
@@ -85,7 +160,7 @@ def rk4(m, d):
         dq = a * k
         qvel = d0.qvel + h * a * f
         qpos = jnp.where(first, d0.qpos, _integrate_pos(m, d0.qpos, dq))
-        d = mjx.forward(m, d.replace(qpos=qpos, qvel=qvel, act=d0.act + h * a * act_dot, time=d0.time + a * h))
+        d = forward(m, d.replace(qpos=qpos, qvel=qvel, act=d0.act + h * a * act_dot, time=d0.time + a * h))
         k = qvel.at[rot].set(dexp_inv(h * dq[rot], qvel[rot])) if len(rot) else qvel
         return (d, k, d.qacc, d.act_dot, ksum + b * k, fsum + b * d.qacc, asum + b * d.act_dot), None
 
@@ -97,11 +172,14 @@ def rk4(m, d):
     return mjx_forward._advance(m, d, asum, fsum, ksum)
 
 
-def step(m, d):
-    """`mjx.step` with the C engine's RK4 (other integrators: MJX's own)."""
+def step(m, d, fixed_solver: bool = False):
+    """`mjx.step` with the C engine's RK4 (other integrators: MJX's own). `fixed_solver`:
+    the constraint solver runs as `solve_fixed` (RK4 only)."""
     if m.opt.integrator != IntegratorType.RK4:
+        if fixed_solver:
+            raise ValueError('the fixed-trip constraint solver is wired into RK4 only')
         return mjx.step(m, d)
-    return rk4(m, d)
+    return rk4(m, d, forward_fixed if fixed_solver else mjx.forward)
 
 
 # --- collisions ----------------------------------------------------------------------------
