@@ -132,12 +132,13 @@ def test_only_agent_pairs_are_collision_candidates(walls):
     assert d.ncon == 3  # floor + 2 walls
 
 
-@pytest.mark.parametrize('name', ['medium'])
-def test_mjx_parity_with_ogbench_env(name):
+@pytest.mark.parametrize('name,loop', [('medium', 'while'), ('medium', 'scan')])
+def test_mjx_parity_with_ogbench_env(name, loop):
     """MJX (float32) vs the ogbench env's own step() from the same states with the same
-    actions: max |dxy| < 1e-3 over 200 steps, with wall contacts."""
+    actions: max |dxy| < 1e-3 over 200 steps, with wall contacts; with MJX's solver loop
+    and with the fixed-trip one (EnvConfig.solver_loop, which also takes physics.rk4)."""
     ref = _ogbench_env(name)
-    env = MazeEnv(EnvConfig(maze=name))
+    env = MazeEnv(EnvConfig(maze=name, solver_loop=loop))
     n, steps = 8, 200
     rng = np.random.default_rng(0)
     starts = env.maze.ij_to_xy(env.maze.free_ij[rng.integers(env.maze.num_free, size=n)]) + rng.uniform(-1.5, 1.5, (n, 2))
@@ -165,3 +166,8 @@ def test_mjx_parity_with_ogbench_env(name):
             worst = max(worst, np.abs(ob - ours[k, t]).max())
     assert hits > 50, 'the test trajectories must hit walls'
     assert worst < 2e-4, worst  # measured 3.7e-5 (medium), 5.0e-5 (giant); the issue asks < 1e-3
+
+
+def test_fixed_trip_solver_needs_rk4():
+    with pytest.raises(ValueError, match="solver_loop='scan' needs integrator='rk4'"):
+        MazeEnv(EnvConfig(maze='tiny', integrator='euler', solver_loop='scan'))
