@@ -24,7 +24,7 @@ if [ "${1:-}" = ant ]; then
   exit
 fi
 if [ "${1:-}" = loops ]; then
-  run 200 bench/bench_eval.py --seeds 1 --variants trainer trainer-scan zero-scan
+  run 150 bench/bench_eval.py --seeds 1 --variants trainer trainer-scan
   run 120 bench/bench_collect.py --walls local --repeats 1 --ogbench-steps 0 --solver-loops while scan
   run 110 bench/bench_ant.py --layouts medium --batch 1024 --walls local --steps 20 --ogbench-steps 0 \
       --solver-loops while scan --diagnose
