@@ -5,7 +5,7 @@
 #   bash bench/run_all.sh protocol   # the full protocol, as many updates as PROTOCOL_STEPS says
 #   bash bench/run_all.sh eval       # evaluation split into its parts (seed vmap, policy, physics, unrolled substeps): ~5 min
 #   bash bench/run_all.sh ant        # ant parity (float32 matmuls), 1M ant collection, expert + oracle success
-#   bash bench/run_all.sh loops      # MJX's solver while loop against EnvConfig.solver_loop='scan': eval, collect, ant
+#   bash bench/run_all.sh loops      # MJX's solver while loop against EnvConfig.solver_loop='scan': eval, collect, ant (~9 min)
 #   bash bench/run_all.sh ant-train  # HIQL beside Pi-HIQL on antmaze-large-navigate (ENV=... for another), 4 seeds
 set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
@@ -24,7 +24,11 @@ if [ "${1:-}" = ant ]; then
   exit
 fi
 if [ "${1:-}" = loops ]; then
-  run 150 bench/bench_eval.py --seeds 1 --variants trainer trainer-scan
+  run 240 bench/bench_eval.py --seeds 1 --variants trainer trainer-scan zero zero-scan
+  mv "$OUT/bench_eval.md" "$OUT/bench_eval_loops.md"
+  # the same question asked of XLA instead: while loops and conditionals inside CUDA graphs
+  XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL \
+      run 90 bench/bench_eval.py --seeds 1 --variants trainer
   run 120 bench/bench_collect.py --walls local --repeats 1 --ogbench-steps 0 --solver-loops while scan
   run 110 bench/bench_ant.py --layouts medium --batch 1024 --walls local --steps 20 --ogbench-steps 0 \
       --solver-loops while scan --diagnose
