@@ -7,7 +7,7 @@ Examples:
 
 import dataclasses
 import sys
-from typing import Optional
+from typing import Literal, Optional
 
 import tyro
 
@@ -24,6 +24,9 @@ class CollectConfig:
     """Output directory."""
     seed: Optional[int] = None
     """Seed (default: the card's)."""
+    solver_loop: Literal['while', 'scan'] = 'while'
+    """MJX constraint solver loop: MJX's while loop, or a fixed-trip masked scan (same
+    results, no host round trip per iteration on a GPU; see README, Physics)."""
 
 
 def main(argv=None):
@@ -31,7 +34,8 @@ def main(argv=None):
     from mjx_gcrl import collect
 
     try:
-        collect.write_dataset(cfg.dataset, cfg.out_dir, num_episodes=cfg.num_episodes, seed=cfg.seed)
+        collect.write_dataset(cfg.dataset, cfg.out_dir, num_episodes=cfg.num_episodes, seed=cfg.seed,
+                              solver_loop=cfg.solver_loop)
     except ValueError as e:
         sys.exit(f'error: {e}')
 

@@ -8,14 +8,13 @@ Variants (each its own compiled program, timed on the same device in the same ru
   agent    `evaluate.make_evaluate` with seed 0's policy, no seed vmap
   zero     the same rollout with a zero action: the physics and bookkeeping alone
   unroll   `agent` on an env with `EnvConfig.unroll_substeps` (the 5 substeps unrolled)
-  trainer-scan  `trainer` on an env with `EnvConfig.solver_loop='scan'`
+  trainer-scan  `trainer` with `TrainConfig.solver_loop='scan'` (the program train.py --solver-loop scan runs)
   scan     `agent` on an env with `EnvConfig.solver_loop='scan'` (no data-dependent loop)
   zero-scan  `zero` on that env
 `agent - zero` is what the policy costs per rollout; `trainer - agent` what the seed vmap costs.
 """
 
 import argparse
-import copy
 import dataclasses
 
 import jax
@@ -36,10 +35,7 @@ def variant_fn(name, tr, states, episodes):
     if name == 'trainer':
         return tr.evaluate, (states, keys)
     if name == 'trainer-scan':
-        tr = copy.copy(tr)
-        tr.env = make_env(dataclasses.replace(tr.env.cfg, solver_loop='scan'))
-        tr._eval = evaluate.make_evaluate(tr.env, episodes)
-        return jax.jit(tr._evaluate), (states, keys)
+        return Trainer(dataclasses.replace(tr.cfg, solver_loop='scan')).evaluate, (states, keys)
     env = tr.env
     if name == 'unroll':
         env = make_env(dataclasses.replace(tr.env.cfg, unroll_substeps=True))

@@ -63,6 +63,10 @@ class TrainConfig:
     """Actor-goal mix (current, trajectory, random); preset 0 1 0, stitch 0 0.5 0.5, explore 0 0 1."""
     dtype: Literal['float32', 'bfloat16'] = 'float32'
     """Matmul compute dtype of the networks (parameters stay float32)."""
+    solver_loop: Literal['while', 'scan'] = 'while'
+    """How the MJX constraint solver iterates in evaluation and dataset generation:
+    MJX's while loop, or a fixed-trip masked scan with the same results and no host round
+    trip per iteration on a GPU (EnvConfig.solver_loop; see README, Physics)."""
     devices: int = 0
     """Devices the seeds are split over (0: as many visible ones as split --seeds evenly); must divide --seeds."""
     distributed: bool = False

@@ -218,6 +218,8 @@ class MazeEnv:
     def __init__(self, cfg: EnvConfig = EnvConfig(), maze: Maze | None = None):
         self.cfg = cfg
         self.maze = maze if maze is not None else mazes.load_maze(cfg.maze)
+        if cfg.solver_loop not in ('while', 'scan'):
+            raise ValueError(f"unknown solver_loop {cfg.solver_loop!r}; available: 'while', 'scan'")
         if cfg.solver_loop == 'scan' and cfg.integrator != 'rk4':
             raise ValueError("solver_loop='scan' needs integrator='rk4'")
         if cfg.max_contacts and cfg.body == 'point':

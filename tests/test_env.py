@@ -168,6 +168,8 @@ def test_mjx_parity_with_ogbench_env(name, loop):
     assert worst < 2e-4, worst  # measured 3.7e-5 (medium), 5.0e-5 (giant); the issue asks < 1e-3
 
 
-def test_fixed_trip_solver_needs_rk4():
+def test_solver_loop_is_checked():
     with pytest.raises(ValueError, match="solver_loop='scan' needs integrator='rk4'"):
         MazeEnv(EnvConfig(maze='tiny', integrator='euler', solver_loop='scan'))
+    with pytest.raises(ValueError, match="unknown solver_loop 'fast'; available: 'while', 'scan'"):
+        MazeEnv(EnvConfig(maze='tiny', solver_loop='fast'))
