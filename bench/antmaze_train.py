@@ -81,13 +81,15 @@ def main():
     p.add_argument('--eval-episodes', type=int, default=50)
     p.add_argument('--dtype', default='float32')
     p.add_argument('--num-episodes', type=int, default=None, help='dataset size override (default: the card)')
+    p.add_argument('--solver-loop', default='while', choices=['while', 'scan'],
+                   help='TrainConfig.solver_loop for collection and evaluation')
     a = p.parse_args()
     dev = jax.devices()[0].device_kind
-    log = dict(env=a.env, device=dev, seeds=a.seeds, dtype=a.dtype, chunk=a.chunk)
+    log = dict(env=a.env, device=dev, seeds=a.seeds, dtype=a.dtype, chunk=a.chunk, solver_loop=a.solver_loop)
 
     trainers = {ag: Trainer(TrainConfig(env=a.env, agent=ag, seeds=a.seeds, eval_episodes=a.eval_episodes,
                                         dtype=a.dtype, log_interval=a.chunk, eval_interval=a.chunk,
-                                        progress=False)) for ag in a.agents}
+                                        solver_loop=a.solver_loop, progress=False)) for ag in a.agents}
     tr0 = next(iter(trainers.values()))
     recipe = tr0.recipe
     n_eps = a.num_episodes or recipe.num_episodes
