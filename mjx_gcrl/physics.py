@@ -124,6 +124,24 @@ def solve_fixed(m, d):
                            '_impl.efc_force': ctx.efc_force})
 
 
+def data_dependent_loops(fn, *args) -> set[str]:
+    """The primitives among 'while' and 'cond' that `fn(*args)` traces to, at any depth.
+    On a GPU each one costs a device-to-host copy and a wait per iteration (scans,
+    whose trip count is known, do not); `EnvConfig.solver_loop='scan'` removes MJX's."""
+    def walk(jaxpr):
+        names = set()
+        for e in jaxpr.eqns:
+            names.add(e.primitive.name)
+            for p in e.params.values():
+                for sub in (p if isinstance(p, (list, tuple)) else [p]):
+                    inner = getattr(sub, 'jaxpr', sub)
+                    if hasattr(inner, 'eqns'):
+                        names |= walk(inner)
+        return names
+
+    return walk(jax.make_jaxpr(fn)(*args).jaxpr) & {'while', 'cond'}
+
+
 def forward_fixed(m, d):
     """`mjx.forward` (JAX backend) with `solve_fixed` as its constraint solver."""
     d = mjx_forward.fwd_position(m, d)

@@ -331,18 +331,6 @@ def test_teleport_moves_the_torso_only():
     np.testing.assert_array_equal(env._teleport(far, jax.random.PRNGKey(3)).qpos, far.qpos)
 
 
-def _loop_primitives(jaxpr):
-    names = set()
-    for e in jaxpr.eqns:
-        names.add(e.primitive.name)
-        for p in e.params.values():
-            for sub in (p if isinstance(p, (list, tuple)) else [p]):
-                inner = getattr(sub, 'jaxpr', sub)
-                if hasattr(inner, 'eqns'):
-                    names |= _loop_primitives(inner)
-    return names & {'while', 'cond'}
-
-
 def test_fixed_trip_solver_equals_mjx_solve(tiny_env):
     """physics.forward_fixed (EnvConfig.solver_loop='scan') gives MJX's forward dynamics
     bit for bit from near-wall states with random controls (contacts active, worlds that
@@ -361,5 +349,5 @@ def test_fixed_trip_solver_equals_mjx_solve(tiny_env):
     assert (np.asarray(b._impl.efc_force) != 0).any(axis=-1).mean() >= 0.5  # contacts push
     np.testing.assert_array_equal(np.asarray(a.qacc), np.asarray(b.qacc))
     np.testing.assert_array_equal(np.asarray(a._impl.efc_force), np.asarray(b._impl.efc_force))
-    assert _loop_primitives(jax.make_jaxpr(ours)(data).jaxpr) == set()
-    assert 'while' in _loop_primitives(jax.make_jaxpr(theirs)(data).jaxpr)
+    assert physics.data_dependent_loops(ours, data) == set()
+    assert 'while' in physics.data_dependent_loops(theirs, data)
