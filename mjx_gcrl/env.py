@@ -218,9 +218,8 @@ class MazeEnv:
     def __init__(self, cfg: EnvConfig = EnvConfig(), maze: Maze | None = None):
         self.cfg = cfg
         self.maze = maze if maze is not None else mazes.load_maze(cfg.maze)
-        if cfg.solver_loop not in ('while', 'scan'):
-            raise ValueError(f"unknown solver_loop {cfg.solver_loop!r}; available: 'while', 'scan'")
-        if cfg.solver_loop == 'scan' and cfg.integrator != 'rk4':
+        self.fixed_solver = physics.fixed_solver(cfg.solver_loop)
+        if self.fixed_solver and cfg.integrator != 'rk4':
             raise ValueError("solver_loop='scan' needs integrator='rk4'")
         if cfg.max_contacts and cfg.body == 'point':
             raise ValueError('max_contacts applies to the ant (the point has one contact per wall box)')
@@ -272,7 +271,7 @@ class MazeEnv:
 
     def mjx_step(self, data):
         """One physics step (the ant's follows the C engine: mjx_gcrl/physics.py)."""
-        if self.cfg.solver_loop == 'scan':
+        if self.fixed_solver:
             return physics.step(self.model, data, fixed_solver=True)
         return mjx.step(self.model, data)
 

@@ -116,8 +116,7 @@ class DirectionEnv:
         from mjx_gcrl.ant import AntMazeEnv, build_ant_spec
         from mjx_gcrl.env import make_mjx_data, put_mjx_model
 
-        if cfg.solver_loop not in ('while', 'scan'):
-            raise ValueError(f"unknown solver_loop {cfg.solver_loop!r}; available: 'while', 'scan'")
+        self.fixed_solver = physics.fixed_solver(cfg.solver_loop)
         self.cfg = cfg
         self.mj_model = build_ant_spec(maze=None, max_contacts=AntMazeEnv.mjx_max_contacts).compile()
         # The maze ant's MJX budget unless told otherwise (None there: the model's 100 / 50).
@@ -136,8 +135,8 @@ class DirectionEnv:
         """The maze ant's step (ctrl = action, then frame_skip steps of mjx_gcrl.physics)."""
         data = data.replace(ctrl=jnp.clip(action, -1.0, 1.0))
         with jax.default_matmul_precision('highest'):  # no TF32 on GPUs (see MazeEnv._substeps)
-            fixed = self.cfg.solver_loop == 'scan'
-            return jax.lax.fori_loop(0, self.frame_skip, lambda _, d: physics.step(self.model, d, fixed), data)
+            return jax.lax.fori_loop(0, self.frame_skip, lambda _, d: physics.step(self.model, d, self.fixed_solver),
+                                     data)
 
     def healthy(self, qpos):
         z_ok = (qpos[2] >= self.cfg.min_z) & (qpos[2] <= self.cfg.max_z)

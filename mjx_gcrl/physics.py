@@ -124,6 +124,16 @@ def solve_fixed(m, d):
                            '_impl.efc_force': ctx.efc_force})
 
 
+SOLVER_LOOPS = ('while', 'scan')
+
+
+def fixed_solver(solver_loop: str) -> bool:
+    """A config's `solver_loop` -> the `fixed_solver` flag of `step`; refuses unknown names."""
+    if solver_loop not in SOLVER_LOOPS:
+        raise ValueError(f'unknown solver_loop {solver_loop!r}; available: {", ".join(map(repr, SOLVER_LOOPS))}')
+    return solver_loop == 'scan'
+
+
 def data_dependent_loops(fn, *args) -> set[str]:
     """The primitives among 'while' and 'cond' that `fn(*args)` traces to, at any depth.
     On a GPU each one costs a device-to-host copy and a wait per iteration (scans,
