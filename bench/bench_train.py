@@ -58,7 +58,11 @@ def main():
     p.add_argument('--dataset-dir', default='datasets')
     p.add_argument('--num-episodes', type=int, default=200)
     p.add_argument('--configs', nargs='+', default=['float32:1', 'float32:8', 'bfloat16:8'])
+    p.add_argument('--label', default='', help='what differs in this run (e.g. its XLA_FLAGS), for the table')
+    p.add_argument('--out-name', default='bench_train.md')
     a = p.parse_args()
+    if a.host_updates < 0:
+        raise SystemExit('--host-updates must be >= 0 (0 skips the host-loop baseline)')
     path = os.path.join(a.dataset_dir, collect.file_stem(a.env) + '.npz')
     if os.path.isfile(path):
         ds = data.load_dataset(path)
@@ -76,13 +80,15 @@ def main():
         rng = np.random.default_rng(0)
         one, _ = upd(one, host_sample(rng, host, cfg.batch_size, tr.sampler_cfg))
         jax.block_until_ready(one)
-        t0 = time.perf_counter()
-        for _ in range(a.host_updates):
-            one, info = upd(one, host_sample(rng, host, cfg.batch_size, tr.sampler_cfg))
-        jax.block_until_ready(one)
-        base = a.host_updates / (time.perf_counter() - t0)
-        rows.append([agent, 'host loop (baseline)', 'float32', 1, f'{base:,.0f}', f'{base:,.0f}', '1.0x'])
-        print(rows[-1], flush=True)
+        base = None
+        if a.host_updates:
+            t0 = time.perf_counter()
+            for _ in range(a.host_updates):
+                one, info = upd(one, host_sample(rng, host, cfg.batch_size, tr.sampler_cfg))
+            jax.block_until_ready(one)
+            base = a.host_updates / (time.perf_counter() - t0)
+            rows.append([agent, 'host loop (baseline)', 'float32', 1, f'{base:,.0f}', f'{base:,.0f}', '1.0x'])
+            print(rows[-1], flush=True)
         for spec in a.configs:
                 dtype, s = spec.split(':')
                 s = int(s)
@@ -98,10 +104,11 @@ def main():
                 jax.block_until_ready(st)
                 ups = a.chunk / (time.perf_counter() - t0)
                 rows.append([agent, f'scan x{a.chunk} (compile {comp:.0f} s)', dtype, s, f'{ups:,.0f}',
-                             f'{ups * s:,.0f}', f'{ups * s / base:.1f}x'])
+                             f'{ups * s:,.0f}', f'{ups * s / base:.1f}x' if base else '-'])
                 print(rows[-1], flush=True)
-    table(f'training throughput, {a.env}, batch 1024, on {jax.devices()[0].device_kind}',
-          ['agent', 'loop', 'dtype', 'seeds', 'updates/s', 'seed-updates/s', 'vs host loop'], rows, 'bench_train.md')
+    label = f' ({a.label})' if a.label else ''
+    table(f'training throughput{label}, {a.env}, batch 1024, on {jax.devices()[0].device_kind}',
+          ['agent', 'loop', 'dtype', 'seeds', 'updates/s', 'seed-updates/s', 'vs host loop'], rows, a.out_name)
 
 
 if __name__ == '__main__':

@@ -60,3 +60,74 @@ def ogbench_locomaze():
         pkg.__path__ = list(spec.submodule_search_locations)
         sys.modules['ogbench'] = pkg
         return importlib.import_module('ogbench.locomaze')
+
+
+def _split_shape(rest):
+    """'(f32[2], s32[]) fusion(...)' -> ('(f32[2], s32[])', 'fusion(...)'); 'f32[3]{0} add(..' likewise."""
+    if rest.startswith('('):
+        depth = 0
+        for i, c in enumerate(rest):
+            depth += (c == '(') - (c == ')')
+            if depth == 0:
+                return rest[:i + 1], rest[i + 1:].lstrip()
+    shape, _, tail = rest.partition(' ')
+    return shape, tail
+
+
+def hlo_index(text):
+    """Instructions of an optimized HLO module's text: {name: dict(shape, op, operands, op_name, source)}.
+
+    `shape` strips layouts ({1,0}); `operands` are the operand names; `op_name` and `source`
+    (file basename:line) come from the instruction's metadata, which says which JAX
+    operation (and which line of our code) the kernel was made from. A profiler trace names
+    fusion kernels and the "XLA Ops" line by these instruction names.
+    """
+    import re
+    index = {}
+    for line in text.splitlines():
+        line = line.strip()
+        if line.startswith('ROOT '):
+            line = line[5:]
+        name, sep, rest = line.partition(' = ')
+        if not sep or ' ' in name or not rest:
+            continue
+        shape, tail = _split_shape(rest)
+        op, paren, args = tail.partition('(')
+        if not paren or not op or ' ' in op:
+            continue
+        depth, end = 1, 0
+        for end, c in enumerate(args):
+            depth += (c == '(') - (c == ')')
+            if depth == 0:
+                break
+        operands = [a.strip().split(' ')[-1].lstrip('%') for a in args[:end].split(',') if a.strip()]
+        meta = re.search(r'op_name="([^"]*)"', tail)
+        src = re.search(r'source_file="([^"]*)"\s+source_line=(\d+)', tail)
+        index[name.lstrip('%')] = dict(
+            shape=re.sub(r'\{[^}]*\}', '', shape), op=op, operands=operands,
+            op_name=meta.group(1) if meta else '',
+            source=f'{os.path.basename(src.group(1))}:{src.group(2)}' if src else '')
+    return index
+
+
+def describe_op(index, name, width=60):
+    """One line for a kernel / HLO op name: 'out <- operand shapes ; jax op path tail ; file:line'."""
+    ins = index.get(name)
+    if ins is None:
+        return ''
+    ops = [index[o]['shape'] for o in ins['operands'] if o in index]
+    shapes = f"{ins['shape']} <- {', '.join(ops[:3])}{' ...' if len(ops) > 3 else ''}"
+    path = '/'.join(ins['op_name'].split('/')[-3:])[-width:]
+    return ' ; '.join(x for x in (shapes, path, ins['source']) if x)
+
+
+def op_scope(op_name):
+    """The part of an HLO op's JAX path that says what it belongs to, e.g.
+    'transpose(jvp(GCActor))' (the actor's backward pass) or 'jvp(GCValue.rep)': the first
+    component after the jit / vmap / scan-loop wrappers. '' when the op has no metadata."""
+    skip = ('jit(', 'vmap(', 'while', 'body', 'closed_call', 'cond', 'branch')
+    parts = [p for p in op_name.split('/') if p]
+    for i, p in enumerate(parts):
+        if not p.startswith(skip) or '(' in p and p.startswith('vmap(') and p != 'vmap()':
+            return p if i + 1 < len(parts) else parts[-1]
+    return parts[-1] if parts else ''

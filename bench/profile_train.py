@@ -6,7 +6,9 @@ Runs `Trainer.run_chunk` (the same scanned, seed-vmapped program `train.py` runs
 compile and warm up, then once under `jax.profiler.trace`, and sums the device events of
 the trace by kernel name. Printed per update: wall time, device busy time (the union of
 kernel intervals, so idle gaps between launches show as wall - busy), kernel launches,
-and the top kernels by time. With --trace-dir the trace itself is kept for TensorBoard /
+and the top kernels by time, each with what the optimized HLO says it is (output and operand
+shapes, the JAX operation and source line it came from; the whole HLO goes to
+$OUT/profile_train_hlo.txt.gz). With --trace-dir the trace itself is kept for TensorBoard /
 Perfetto.
 """
 
@@ -22,7 +24,7 @@ import time
 
 import jax
 
-from bench.common import table
+from bench.common import describe_op, hlo_index, op_scope, table
 from mjx_gcrl import collect, data
 from mjx_gcrl.config import TrainConfig
 from mjx_gcrl.trainer import Trainer, seed_keys
@@ -72,6 +74,58 @@ def busy_time(events):
     return total
 
 
+def report(events, ops, tracks, index, n, wall, title, seeds, top_n):
+    """The summary, kernel, HLO-op and scope tables of one profiled chunk of n updates."""
+    per = collections.defaultdict(lambda: [0.0, 0])
+    for name, _, dur in events:
+        per[name][0] += dur
+        per[name][1] += 1
+    busy = busy_time(events)
+    kernel_sum = sum(v[0] for v in per.values())
+    summary = [['wall per update (ms)', f'{wall / n * 1e3:.3f}'],
+               ['device busy per update (ms)', f'{busy / n / 1e3:.3f}'],
+               ['kernel time per update (ms, summed)', f'{kernel_sum / n / 1e3:.3f}'],
+               ['kernel launches per update', f'{len(events) / n:.0f}'],
+               ['distinct kernels', f'{len(per)}'],
+               ['seed-updates/s', f'{seeds * n / wall:,.0f}']]
+    table(title, ['quantity', 'value'], summary, 'profile_train_summary.md')
+    top = sorted(per.items(), key=lambda kv: -kv[1][0])[:top_n]
+    rows = [[name[:70], f'{t / n:.1f}', f'{100 * t / kernel_sum:.1f}', f'{c / n:.1f}', describe_op(index, name)]
+            for name, (t, c) in top]
+    table(f'top kernels, {title}', ['kernel', 'us per update', '% of kernel time', 'launches per update',
+                                    'HLO: out <- operands ; JAX op ; line'],
+          rows, 'profile_train_kernels.md')
+    print('device tracks:', tracks)
+    if ops:  # the same time by HLO op (fusion names map back to the optimized HLO)
+        per_op = collections.defaultdict(lambda: [0.0, 0])
+        for name, _, dur in ops:
+            if index.get(name, {}).get('op') in ('while', 'conditional', 'call'):
+                continue  # a loop's own event spans the ops inside it
+            per_op[name][0] += dur
+            per_op[name][1] += 1
+        op_sum = sum(v[0] for v in per_op.values())
+        top = sorted(per_op.items(), key=lambda kv: -kv[1][0])[:top_n]
+        table(f'top HLO ops, {title}', ['op', 'us per update', '% of op time', 'runs per update',
+                                        'HLO: out <- operands ; JAX op ; line'],
+              [[k[:70], f'{t / n:.1f}', f'{100 * t / op_sum:.1f}', f'{c / n:.1f}', describe_op(index, k)]
+               for k, (t, c) in top],
+              'profile_train_ops.md')
+    # Time by what it belongs to (the JAX path's first component: which network, which
+    # method, forward or backward), from the HLO ops where the trace has them.
+    named = ops if ops else events
+    per_scope = collections.defaultdict(float)
+    for name, _, dur in named:
+        ins = index.get(name)
+        if ins and ins['op'] in ('while', 'conditional', 'call'):
+            continue  # a loop's own event spans the ops inside it
+        per_scope[op_scope(ins['op_name']) if ins else '(not in the HLO: library kernel)'] += dur
+    scope_sum = sum(per_scope.values())
+    table(f'time by JAX scope, {title}', ['scope', 'us per update', '%'],
+          [[k or '(no metadata)', f'{t / n:.1f}', f'{100 * t / scope_sum:.1f}']
+           for k, t in sorted(per_scope.items(), key=lambda kv: -kv[1])[:30]], 'profile_train_scopes.md')
+    return per, busy
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument('--env', default='pointmaze-medium-navigate')
@@ -91,15 +145,24 @@ def main():
                       log_interval=a.chunk, eval_interval=a.chunk, train_steps=a.chunk, progress=False)
     tr = Trainer(cfg)
     st = tr.init(seed_keys(cfg), tr.geometry(ds))
-    for _ in range(2):  # compile, then one warm chunk
-        st, _ = tr.run_chunk(st, ds)
+    # Compile once, explicitly, to keep the optimized HLO: the trace names kernels and HLO ops
+    # by its instruction names, and their metadata says which JAX operation made each.
+    t0 = time.perf_counter()
+    compiled = tr.run_chunk.lower(st, ds).compile()
+    print(f'compile {time.perf_counter() - t0:.1f} s', flush=True)
+    hlo = compiled.as_text()
+    index = hlo_index(hlo)
+    with gzip.open(os.path.join(out, 'profile_train_hlo.txt.gz'), 'wt') as f:
+        f.write(hlo)
+    for _ in range(2):  # one warm-up chunk, then a second one to be sure
+        st, _ = compiled(st, ds)
         jax.block_until_ready(st)
     # The profiler writes a deep tree of files; the device tool brings back only a few, so
     # the trace stays outside $OUT unless --trace-dir says where to keep it.
     trace_dir = a.trace_dir or tempfile.mkdtemp(prefix='trace_train_')
     with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
         t0 = time.perf_counter()
-        st, _ = tr.run_chunk(st, ds)
+        st, _ = compiled(st, ds)
         jax.block_until_ready(st)
         wall = time.perf_counter() - t0
     paths = sorted(glob.glob(os.path.join(trace_dir, '**', '*perfetto_trace.json.gz'), recursive=True))
@@ -113,34 +176,7 @@ def main():
         print(f'{title}: {wall / n * 1e3:.3f} ms per update; the trace has no device tracks '
               f'(tracks: {tracks}), so there are no kernels to sum (a CPU backend runs no device kernels).')
         return
-    per = collections.defaultdict(lambda: [0.0, 0])
-    for name, _, dur in events:
-        per[name][0] += dur
-        per[name][1] += 1
-    busy = busy_time(events)
-    kernel_sum = sum(v[0] for v in per.values())
-    summary = [['wall per update (ms)', f'{wall / n * 1e3:.3f}'],
-               ['device busy per update (ms)', f'{busy / n / 1e3:.3f}'],
-               ['kernel time per update (ms, summed)', f'{kernel_sum / n / 1e3:.3f}'],
-               ['kernel launches per update', f'{len(events) / n:.0f}'],
-               ['distinct kernels', f'{len(per)}'],
-               ['seed-updates/s', f'{a.seeds * n / wall:,.0f}']]
-    table(title, ['quantity', 'value'], summary, 'profile_train_summary.md')
-    top = sorted(per.items(), key=lambda kv: -kv[1][0])[:a.top]
-    rows = [[name[:70], f'{t / n:.1f}', f'{100 * t / kernel_sum:.1f}', f'{c / n:.1f}'] for name, (t, c) in top]
-    table(f'top kernels, {title}', ['kernel', 'us per update', '% of kernel time', 'launches per update'],
-          rows, 'profile_train_kernels.md')
-    print('device tracks:', tracks)
-    if ops:  # the same time by HLO op (fusion names map back to the optimized HLO)
-        per_op = collections.defaultdict(lambda: [0.0, 0])
-        for name, _, dur in ops:
-            per_op[name][0] += dur
-            per_op[name][1] += 1
-        op_sum = sum(v[0] for v in per_op.values())
-        top = sorted(per_op.items(), key=lambda kv: -kv[1][0])[:a.top]
-        table(f'top HLO ops, {title}', ['op', 'us per update', '% of op time', 'runs per update'],
-              [[k[:70], f'{t / n:.1f}', f'{100 * t / op_sum:.1f}', f'{c / n:.1f}'] for k, (t, c) in top],
-              'profile_train_ops.md')
+    per, busy = report(events, ops, tracks, index, n, wall, title, a.seeds, a.top)
     with open(os.path.join(out, 'profile_train.json'), 'w') as f:
         json.dump(dict(config=dataclasses.asdict(cfg), wall_s=wall, updates=n, busy_us=busy,
                        kernels={k: v for k, v in per.items()}), f, indent=1)

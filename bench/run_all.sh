@@ -6,6 +6,7 @@
 #   bash bench/run_all.sh eval       # evaluation split into its parts (seed vmap, policy, physics, unrolled substeps): ~5 min
 #   bash bench/run_all.sh ant        # ant parity (float32 matmuls), 1M ant collection, expert + oracle success
 #   bash bench/run_all.sh loops      # MJX's solver while loop against EnvConfig.solver_loop='scan': eval, collect, ant (~9 min)
+#   bash bench/run_all.sh diag       # bar 3 under both solver loops; the training kernels mapped to the HLO; training under XLA flags (~8 min)
 #   bash bench/run_all.sh ant-train  # HIQL beside Pi-HIQL on antmaze-large-navigate (ENV=... for another), 4 seeds
 set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
@@ -33,6 +34,26 @@ if [ "${1:-}" = loops ]; then
   run 110 bench/bench_ant.py --layouts medium --batch 1024 --walls local --steps 20 --ogbench-steps 0 \
       --solver-loops while scan --diagnose
   rm -f "$OUT"/*.json  # the device tool brings back 8 files at most: the .md tables and bench.log
+  exit
+fi
+if [ "${1:-}" = diag ]; then
+  run 200 bench/bench_eval.py --seeds 1 --variants trainer trainer-scan
+  run 110 bench/profile_train.py --agent pi-hiql --seeds 8 --dtype bfloat16 --chunk 100
+  timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
+  run 90 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 200 --configs bfloat16:8 \
+      --dataset-dir /tmp/ds --label 'default XLA flags' --out-name bench_train_0.md
+  i=1
+  for flags in --xla_gpu_triton_gemm_any=true --xla_gpu_enable_triton_gemm=false \
+               --xla_gpu_enable_cublaslt=true --xla_gpu_exhaustive_tiling_search=true; do
+    XLA_FLAGS=$flags run 75 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 0 \
+        --configs bfloat16:8 --dataset-dir /tmp/ds --label "$flags" --out-name bench_train_$i.md
+    i=$((i + 1))
+  done
+  cat "$OUT"/bench_train_*.md > "$OUT/bench_train_xla.md"
+  cat "$OUT"/profile_train_summary.md "$OUT"/profile_train_scopes.md "$OUT"/profile_train_kernels.md \
+      "$OUT"/profile_train_ops.md > "$OUT/profile_train_all.md" 2>/dev/null
+  rm -f "$OUT"/*.json "$OUT"/bench_train_[0-9].md "$OUT"/profile_train_summary.md "$OUT"/profile_train_scopes.md \
+      "$OUT"/profile_train_kernels.md "$OUT"/profile_train_ops.md
   exit
 fi
 if [ "${1:-}" = eval ]; then
