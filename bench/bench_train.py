@@ -57,7 +57,8 @@ def main():
     p.add_argument('--host-updates', type=int, default=300)
     p.add_argument('--dataset-dir', default='datasets')
     p.add_argument('--num-episodes', type=int, default=200)
-    p.add_argument('--configs', nargs='+', default=['float32:1', 'float32:8', 'bfloat16:8'])
+    p.add_argument('--configs', nargs='+', default=['float32:1', 'float32:8', 'bfloat16:8'],
+                   help='dtype:seeds[:norm_dtype], e.g. bfloat16:8:compute (TrainConfig.norm_dtype)')
     p.add_argument('--label', default='', help='what differs in this run (e.g. its XLA_FLAGS), for the table')
     p.add_argument('--out-name', default='bench_train.md')
     a = p.parse_args()
@@ -90,9 +91,9 @@ def main():
             rows.append([agent, 'host loop (baseline)', 'float32', 1, f'{base:,.0f}', f'{base:,.0f}', '1.0x'])
             print(rows[-1], flush=True)
         for spec in a.configs:
-                dtype, s = spec.split(':')
+                dtype, s, *norm = spec.split(':')
                 s = int(s)
-                cfg = dataclasses.replace(cfg, seeds=s, dtype=dtype)
+                cfg = dataclasses.replace(cfg, seeds=s, dtype=dtype, norm_dtype=norm[0] if norm else 'float32')
                 tr = Trainer(cfg)
                 st = tr.init(seed_keys(cfg), tr.geometry(ds))
                 t0 = time.perf_counter()
@@ -103,7 +104,8 @@ def main():
                 st, m = tr.run_chunk(st, ds)
                 jax.block_until_ready(st)
                 ups = a.chunk / (time.perf_counter() - t0)
-                rows.append([agent, f'scan x{a.chunk} (compile {comp:.0f} s)', dtype, s, f'{ups:,.0f}',
+                rows.append([agent, f'scan x{a.chunk} (compile {comp:.0f} s)',
+                             dtype + (' (LayerNorm in bfloat16)' if cfg.norm_dtype == 'compute' else ''), s, f'{ups:,.0f}',
                              f'{ups * s:,.0f}', f'{ups * s / base:.1f}x' if base else '-'])
                 print(rows[-1], flush=True)
     label = f' ({a.label})' if a.label else ''

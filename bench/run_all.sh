@@ -40,11 +40,10 @@ if [ "${1:-}" = diag ]; then
   run 200 bench/bench_eval.py --seeds 1 --variants trainer trainer-scan
   run 110 bench/profile_train.py --agent pi-hiql --seeds 8 --dtype bfloat16 --chunk 100
   timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
-  run 90 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 200 --configs bfloat16:8 \
+  run 120 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 200 --configs bfloat16:8 bfloat16:8:compute \
       --dataset-dir /tmp/ds --label 'default XLA flags' --out-name bench_train_0.md
   i=1
-  for flags in --xla_gpu_triton_gemm_any=true --xla_gpu_enable_triton_gemm=false \
-               --xla_gpu_enable_cublaslt=true --xla_gpu_exhaustive_tiling_search=true; do
+  for flags in --xla_gpu_triton_gemm_any=true --xla_gpu_enable_triton_gemm=false --xla_gpu_enable_cublaslt=true; do
     XLA_FLAGS=$flags run 75 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 0 \
         --configs bfloat16:8 --dataset-dir /tmp/ds --label "$flags" --out-name bench_train_$i.md
     i=$((i + 1))

@@ -63,6 +63,10 @@ class TrainConfig:
     """Actor-goal mix (current, trajectory, random); preset 0 1 0, stitch 0 0.5 0.5, explore 0 0 1."""
     dtype: Literal['float32', 'bfloat16'] = 'float32'
     """Matmul compute dtype of the networks (parameters stay float32)."""
+    norm_dtype: Literal['float32', 'compute'] = 'float32'
+    """Dtype of the LayerNorms' elementwise arithmetic: float32 (flax's LayerNorm), or the
+    compute dtype (statistics still accumulated in float32; with bfloat16, every full-size
+    LayerNorm tensor of the forward and backward passes is bfloat16). Same parameters."""
     solver_loop: Literal['while', 'scan'] = 'while'
     """How the MJX constraint solver iterates in evaluation and dataset generation:
     MJX's while loop, or a fixed-trip masked scan with the same results and no host round
@@ -126,7 +130,7 @@ def presets(cfg: TrainConfig):
     body, maze, kind = parse_env_name(cfg.env)
     is_hiql = cfg.agent.endswith('hiql')
     discount = cfg.discount or (0.995 if maze == 'giant' or body == 'humanoid' else 0.99)
-    over: dict = dict(discount=discount, dtype=cfg.dtype)
+    over: dict = dict(discount=discount, dtype=cfg.dtype, norm_in_dtype=cfg.norm_dtype == 'compute')
     if cfg.hidden_dims is not None:
         over.update(actor_hidden_dims=tuple(cfg.hidden_dims), value_hidden_dims=tuple(cfg.hidden_dims))
     if kind == 'explore' and is_hiql:

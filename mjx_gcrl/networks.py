@@ -33,13 +33,45 @@ def ensemblize(cls, num: int, in_axes=None, out_axes=0):
                    in_axes=in_axes, out_axes=out_axes, axis_size=num)
 
 
+class LayerNorm(nn.Module):
+    """LayerNorm whose elementwise arithmetic runs in the compute dtype.
+
+    The statistics are accumulated in float32 (mean and E[x^2] of the float32-cast input,
+    as flax's fast variance), then the normalisation, scale and bias run in `dtype`: in
+    bfloat16, every full-size tensor of the forward and backward passes is bfloat16, where
+    flax's LayerNorm computes them in float32 and doubles their bytes. The same parameters
+    ('scale', 'bias', float32) and, in float32, the same function as `flax.linen.LayerNorm`.
+    """
+
+    epsilon: float = 1e-6
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        d = x.shape[-1]
+        scale = self.param('scale', nn.initializers.ones, (d,), jnp.float32)
+        bias = self.param('bias', nn.initializers.zeros, (d,), jnp.float32)
+        acc = jnp.promote_types(x.dtype, jnp.float32)
+        xa = x.astype(acc)
+        mean = jnp.mean(xa, axis=-1, keepdims=True)
+        var = jnp.maximum(jnp.mean(xa * xa, axis=-1, keepdims=True) - mean * mean, 0.0)
+        inv = jax.lax.rsqrt(var + self.epsilon)
+        dt = self.dtype
+        x = x.astype(dt)
+        return (x - mean.astype(dt)) * (inv.astype(dt) * scale.astype(dt)) + bias.astype(dt)
+
+
 class MLP(nn.Module):
-    """Dense -> GELU -> LayerNorm per hidden layer; `hidden_dims` includes the output size."""
+    """Dense -> GELU -> LayerNorm per hidden layer; `hidden_dims` includes the output size.
+
+    `norm_in_dtype`: the LayerNorm's elementwise arithmetic runs in `dtype` (`LayerNorm`
+    above) instead of float32 (`flax.linen.LayerNorm`); the parameters are the same."""
 
     hidden_dims: Sequence[int]
     activate_final: bool = False
     layer_norm: bool = False
     dtype: Dtype = jnp.float32
+    norm_in_dtype: bool = False
 
     @nn.compact
     def __call__(self, x):
@@ -48,7 +80,9 @@ class MLP(nn.Module):
             x = nn.Dense(size, kernel_init=default_init(), dtype=self.dtype, param_dtype=jnp.float32)(x)
             if i + 1 < len(self.hidden_dims) or self.activate_final:
                 x = nn.gelu(x)
-                if self.layer_norm:
+                if self.layer_norm and self.norm_in_dtype:
+                    x = LayerNorm(dtype=self.dtype)(x)
+                elif self.layer_norm:
                     x = nn.LayerNorm(dtype=self.dtype, param_dtype=jnp.float32)(x)
         return x
 
@@ -69,11 +103,12 @@ class GoalRep(nn.Module):
     rep_dim: int
     layer_norm: bool = True
     dtype: Dtype = jnp.float32
+    norm_in_dtype: bool = False
 
     @nn.compact
     def __call__(self, x):
         x = MLP((*self.hidden_dims, self.rep_dim), activate_final=False, layer_norm=self.layer_norm,
-                dtype=self.dtype)(x)
+                dtype=self.dtype, norm_in_dtype=self.norm_in_dtype)(x)
         return LengthNormalize()(x)
 
 
@@ -89,15 +124,17 @@ class GCValue(nn.Module):
     num_heads: int = 2
     layer_norm: bool = True
     dtype: Dtype = jnp.float32
+    norm_in_dtype: bool = False
 
     def setup(self):
         if self.rep_dim is not None:
-            self.goal_rep = GoalRep(self.hidden_dims, self.rep_dim, layer_norm=self.layer_norm, dtype=self.dtype)
+            self.goal_rep = GoalRep(self.hidden_dims, self.rep_dim, layer_norm=self.layer_norm, dtype=self.dtype,
+                                    norm_in_dtype=self.norm_in_dtype)
         # Each head reads its own copy of the input (in_axes=0): the same values as one shared
         # input, and the input gradient of every head comes out of one reverse pass.
         heads = ensemblize(MLP, self.num_heads, in_axes=0)
         self.heads = heads((*self.hidden_dims, 1), activate_final=False, layer_norm=self.layer_norm,
-                           dtype=self.dtype)
+                           dtype=self.dtype, norm_in_dtype=self.norm_in_dtype)
 
     def rep(self, observations, goals):
         return self.goal_rep(jnp.concatenate([observations, goals], axis=-1))
@@ -179,10 +216,12 @@ class GCActor(nn.Module):
     layer_norm: bool = False
     final_init_scale: float = 1e-2
     dtype: Dtype = jnp.float32
+    norm_in_dtype: bool = False
 
     @nn.compact
     def __call__(self, x):
-        h = MLP(self.hidden_dims, activate_final=True, layer_norm=self.layer_norm, dtype=self.dtype)(x)
+        h = MLP(self.hidden_dims, activate_final=True, layer_norm=self.layer_norm, dtype=self.dtype,
+                norm_in_dtype=self.norm_in_dtype)(x)
         mean = nn.Dense(self.action_dim, kernel_init=default_init(self.final_init_scale), dtype=self.dtype,
                         param_dtype=jnp.float32)(h).astype(_out_dtype(self.dtype))
         return Gaussian(mean=mean, log_std=jnp.zeros_like(mean))

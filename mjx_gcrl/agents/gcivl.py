@@ -44,6 +44,9 @@ class GCIVLConfig:
     """The Eikonal regulariser on the value net (weight 0 = plain GCIVL)."""
     dtype: str = 'float32'
     """Compute dtype of the networks (params stay float32), e.g. 'bfloat16'."""
+    norm_in_dtype: bool = False
+    """Run the LayerNorms' elementwise arithmetic in `dtype` (statistics still accumulated in
+    float32); off: float32, as flax's LayerNorm. Same parameters either way."""
 
 
 class GCIVLNetworks(NamedTuple):
@@ -52,10 +55,10 @@ class GCIVLNetworks(NamedTuple):
 
 
 def build_networks(cfg: GCIVLConfig, act_dim: int) -> GCIVLNetworks:
-    dtype = jnp.dtype(cfg.dtype)
+    kw = dict(dtype=jnp.dtype(cfg.dtype), norm_in_dtype=cfg.norm_in_dtype)
     return GCIVLNetworks(
-        value=GCValue(tuple(cfg.value_hidden_dims), rep_dim=None, layer_norm=cfg.layer_norm, dtype=dtype),
-        actor=GCActor(tuple(cfg.actor_hidden_dims), act_dim, layer_norm=cfg.actor_layer_norm, dtype=dtype))
+        value=GCValue(tuple(cfg.value_hidden_dims), rep_dim=None, layer_norm=cfg.layer_norm, **kw),
+        actor=GCActor(tuple(cfg.actor_hidden_dims), act_dim, layer_norm=cfg.actor_layer_norm, **kw))
 
 
 class GCIVLAgent(flax.struct.PyTreeNode):

@@ -143,6 +143,9 @@ class HIQLConfig:
     """The Eikonal regulariser on the value net (weight 0 = plain HIQL)."""
     dtype: str = 'float32'
     """Compute dtype of the networks (params stay float32), e.g. 'bfloat16'."""
+    norm_in_dtype: bool = False
+    """Run the LayerNorms' elementwise arithmetic in `dtype` (statistics still accumulated in
+    float32); off: float32, as flax's LayerNorm. Same parameters either way."""
 
 
 class HIQLNetworks(NamedTuple):
@@ -152,12 +155,11 @@ class HIQLNetworks(NamedTuple):
 
 
 def build_networks(cfg: HIQLConfig, act_dim: int) -> HIQLNetworks:
-    dtype = jnp.dtype(cfg.dtype)
+    kw = dict(dtype=jnp.dtype(cfg.dtype), norm_in_dtype=cfg.norm_in_dtype)
     return HIQLNetworks(
-        value=GCValue(tuple(cfg.value_hidden_dims), rep_dim=cfg.rep_dim, layer_norm=cfg.layer_norm, dtype=dtype),
-        low_actor=GCActor(tuple(cfg.actor_hidden_dims), act_dim, layer_norm=cfg.actor_layer_norm, dtype=dtype),
-        high_actor=GCActor(tuple(cfg.actor_hidden_dims), cfg.rep_dim, layer_norm=cfg.actor_layer_norm,
-                           dtype=dtype))
+        value=GCValue(tuple(cfg.value_hidden_dims), rep_dim=cfg.rep_dim, layer_norm=cfg.layer_norm, **kw),
+        low_actor=GCActor(tuple(cfg.actor_hidden_dims), act_dim, layer_norm=cfg.actor_layer_norm, **kw),
+        high_actor=GCActor(tuple(cfg.actor_hidden_dims), cfg.rep_dim, layer_norm=cfg.actor_layer_norm, **kw))
 
 
 class HIQLAgent(flax.struct.PyTreeNode):
