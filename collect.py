@@ -24,9 +24,10 @@ class CollectConfig:
     """Output directory."""
     seed: Optional[int] = None
     """Seed (default: the card's)."""
-    solver_loop: Literal['while', 'scan'] = 'while'
+    solver_loop: Literal['while', 'scan', 'auto'] = 'while'
     """MJX constraint solver loop: MJX's while loop, or a fixed-trip masked scan (same
-    results, no host round trip per iteration on a GPU; see README, Physics)."""
+    results, no host round trip per iteration on a GPU); 'auto': scan on a GPU, while
+    elsewhere (see README, Physics)."""
 
 
 def main(argv=None):

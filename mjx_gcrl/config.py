@@ -67,10 +67,11 @@ class TrainConfig:
     """Dtype of the LayerNorms' elementwise arithmetic: float32 (flax's LayerNorm), or the
     compute dtype (statistics still accumulated in float32; with bfloat16, every full-size
     LayerNorm tensor of the forward and backward passes is bfloat16). Same parameters."""
-    solver_loop: Literal['while', 'scan'] = 'while'
+    solver_loop: Literal['while', 'scan', 'auto'] = 'while'
     """How the MJX constraint solver iterates in evaluation and dataset generation:
     MJX's while loop, or a fixed-trip masked scan with the same results and no host round
-    trip per iteration on a GPU (EnvConfig.solver_loop; see README, Physics)."""
+    trip per iteration on a GPU; 'auto': scan on a GPU, while elsewhere
+    (EnvConfig.solver_loop; see README, Physics)."""
     devices: int = 0
     """Devices the seeds are split over (0: as many visible ones as split --seeds evenly); must divide --seeds."""
     distributed: bool = False

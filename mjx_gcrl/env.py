@@ -55,8 +55,9 @@ class EnvConfig:
     """Physics integrator. OGBench uses RK4; Euler is faster but does not match it."""
     unroll_substeps: bool = False
     """Unroll the 5 physics substeps in the graph (longer compile, maybe faster on GPU)."""
-    solver_loop: Literal['while', 'scan'] = 'while'
-    """How MJX's constraint solver iterates (RK4 only for 'scan'). 'while': MJX's own
+    solver_loop: Literal['while', 'scan', 'auto'] = 'while'
+    """How MJX's constraint solver iterates (RK4 only for 'scan'; 'auto': 'scan' on a GPU,
+    'while' elsewhere or with Euler, see `physics.resolve_solver_loop`). 'while': MJX's own
     `while_loop`, which stops when every world has converged. 'scan': exactly
     `solver_iterations` masked iterations (`physics.solve_fixed`), the same results without
     a loop whose trip count depends on data, which a GPU runs with a device-to-host copy
@@ -218,7 +219,11 @@ class MazeEnv:
     def __init__(self, cfg: EnvConfig = EnvConfig(), maze: Maze | None = None):
         self.cfg = cfg
         self.maze = maze if maze is not None else mazes.load_maze(cfg.maze)
-        self.fixed_solver = physics.fixed_solver(cfg.solver_loop)
+        loop = physics.resolve_solver_loop(cfg.solver_loop)
+        if cfg.solver_loop == 'auto' and cfg.integrator != 'rk4':
+            loop = 'while'
+        self.solver_loop = loop  # the loop this env runs: 'while' or 'scan'
+        self.fixed_solver = loop == 'scan'
         if self.fixed_solver and cfg.integrator != 'rk4':
             raise ValueError("solver_loop='scan' needs integrator='rk4'")
         if cfg.max_contacts and cfg.body == 'point':

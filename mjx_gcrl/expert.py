@@ -75,7 +75,7 @@ class DirectionEnvConfig:
     `AntMazeEnv.mjx_solver_iterations`, so the expert learns the physics it collects data in)."""
     ls_iterations: Optional[int] = None
     """Line-search iterations per Newton iteration (None: `AntMazeEnv.mjx_ls_iterations`)."""
-    solver_loop: Literal['while', 'scan'] = 'while'
+    solver_loop: Literal['while', 'scan', 'auto'] = 'while'
     """The constraint solver's loop, as `EnvConfig.solver_loop` (same physics either way)."""
 
 

@@ -124,14 +124,25 @@ def solve_fixed(m, d):
                            '_impl.efc_force': ctx.efc_force})
 
 
-SOLVER_LOOPS = ('while', 'scan')
+SOLVER_LOOPS = ('while', 'scan', 'auto')
 
 
-def fixed_solver(solver_loop: str) -> bool:
-    """A config's `solver_loop` -> the `fixed_solver` flag of `step`; refuses unknown names."""
+def resolve_solver_loop(solver_loop: str, backend: str | None = None) -> str:
+    """A config's `solver_loop` -> 'while' or 'scan'; refuses unknown names.
+
+    'auto' is 'scan' on a GPU, where MJX's while loop costs a host round trip per
+    iteration, and 'while' elsewhere (on a CPU the loop costs nothing and stops early).
+    `backend`: jax's default backend unless given."""
     if solver_loop not in SOLVER_LOOPS:
         raise ValueError(f'unknown solver_loop {solver_loop!r}; available: {", ".join(map(repr, SOLVER_LOOPS))}')
-    return solver_loop == 'scan'
+    if solver_loop != 'auto':
+        return solver_loop
+    return 'scan' if (backend or jax.default_backend()) in ('gpu', 'cuda', 'rocm') else 'while'
+
+
+def fixed_solver(solver_loop: str, backend: str | None = None) -> bool:
+    """A config's `solver_loop` -> the `fixed_solver` flag of `step` (see resolve_solver_loop)."""
+    return resolve_solver_loop(solver_loop, backend) == 'scan'
 
 
 def data_dependent_loops(fn, *args) -> set[str]:

@@ -7,7 +7,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_gcrl import mazes
+from mjx_gcrl import mazes, physics
 from mjx_gcrl.env import EnvConfig, MazeEnv, _ring_table, build_mj_model
 
 
@@ -171,5 +171,12 @@ def test_mjx_parity_with_ogbench_env(name, loop):
 def test_solver_loop_is_checked():
     with pytest.raises(ValueError, match="solver_loop='scan' needs integrator='rk4'"):
         MazeEnv(EnvConfig(maze='tiny', integrator='euler', solver_loop='scan'))
-    with pytest.raises(ValueError, match="unknown solver_loop 'fast'; available: 'while', 'scan'"):
+    with pytest.raises(ValueError, match="unknown solver_loop 'fast'; available: 'while', 'scan', 'auto'"):
         MazeEnv(EnvConfig(maze='tiny', solver_loop='fast'))
+    # 'auto': the fixed-trip scan where a GPU would pay a round trip per iteration, MJX's loop elsewhere
+    assert physics.resolve_solver_loop('auto', backend='gpu') == 'scan'
+    assert physics.resolve_solver_loop('auto', backend='cpu') == 'while'
+    assert physics.resolve_solver_loop('while', backend='gpu') == 'while'
+    env = MazeEnv(EnvConfig(maze='tiny', solver_loop='auto'))
+    assert (env.solver_loop, env.fixed_solver) == (('scan', True) if jax.default_backend() == 'gpu' else ('while', False))
+    assert MazeEnv(EnvConfig(maze='tiny', integrator='euler', solver_loop='auto')).solver_loop == 'while'
