@@ -37,22 +37,18 @@ if [ "${1:-}" = loops ]; then
   exit
 fi
 if [ "${1:-}" = diag ]; then
-  run 200 bench/bench_eval.py --seeds 1 --variants trainer trainer-scan
-  run 110 bench/profile_train.py --agent pi-hiql --seeds 8 --dtype bfloat16 --chunk 100
+  # the device tool brings back 8 files at most: fold each step's tables into tables.md as it ends
+  fold() { for f in "$OUT"/*.md; do [ "$f" = "$OUT/tables.md" ] || { cat "$f"; echo; rm "$f"; } >> "$OUT/tables.md"; done
+           rm -f "$OUT"/*.json; }
+  run 200 bench/bench_eval.py --seeds 1 --variants trainer trainer-scan; fold
+  run 110 bench/profile_train.py --agent pi-hiql --seeds 8 --dtype bfloat16 --chunk 100; fold
   timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
   run 120 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 200 --configs bfloat16:8 bfloat16:8:compute \
-      --dataset-dir /tmp/ds --label 'default XLA flags' --out-name bench_train_0.md
-  i=1
+      --dataset-dir /tmp/ds --label 'default XLA flags'; fold
   for flags in --xla_gpu_triton_gemm_any=true --xla_gpu_enable_triton_gemm=false --xla_gpu_enable_cublaslt=true; do
     XLA_FLAGS=$flags run 75 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 0 \
-        --configs bfloat16:8 --dataset-dir /tmp/ds --label "$flags" --out-name bench_train_$i.md
-    i=$((i + 1))
+        --configs bfloat16:8 --dataset-dir /tmp/ds --label "$flags"; fold
   done
-  cat "$OUT"/bench_train_*.md > "$OUT/bench_train_xla.md"
-  cat "$OUT"/profile_train_summary.md "$OUT"/profile_train_scopes.md "$OUT"/profile_train_kernels.md \
-      "$OUT"/profile_train_ops.md > "$OUT/profile_train_all.md" 2>/dev/null
-  rm -f "$OUT"/*.json "$OUT"/bench_train_[0-9].md "$OUT"/profile_train_summary.md "$OUT"/profile_train_scopes.md \
-      "$OUT"/profile_train_kernels.md "$OUT"/profile_train_ops.md
   exit
 fi
 if [ "${1:-}" = eval ]; then
