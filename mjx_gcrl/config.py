@@ -65,8 +65,8 @@ class TrainConfig:
     """Matmul compute dtype of the networks (parameters stay float32)."""
     norm_dtype: Literal['float32', 'compute'] = 'float32'
     """Dtype of the LayerNorms' elementwise arithmetic: float32 (flax's LayerNorm), or the
-    compute dtype (statistics still accumulated in float32; with bfloat16, every full-size
-    LayerNorm tensor of the forward and backward passes is bfloat16). Same parameters."""
+    compute dtype (statistics still accumulated in float32; with bfloat16, the normalised
+    tensors and their gradients are bfloat16, not float32). Same parameters."""
     solver_loop: Literal['while', 'scan', 'auto'] = 'while'
     """How the MJX constraint solver iterates in evaluation and dataset generation:
     MJX's while loop, or a fixed-trip masked scan with the same results and no host round
