@@ -38,8 +38,9 @@ class LayerNorm(nn.Module):
 
     The statistics are accumulated in float32 (mean and E[x^2] of the float32-cast input,
     as flax's fast variance), then the normalisation, scale and bias run in `dtype`: in
-    bfloat16, every full-size tensor of the forward and backward passes is bfloat16, where
-    flax's LayerNorm computes them in float32 and doubles their bytes. The same parameters
+    bfloat16 the normalised tensors and their gradients are bfloat16, where flax's
+    LayerNorm computes them in float32 and doubles their bytes (the statistics' inputs and
+    their gradients stay float32). The same parameters
     ('scale', 'bias', float32) and, in float32, the same function as `flax.linen.LayerNorm`.
     """
 
