@@ -41,10 +41,10 @@ if [ "${1:-}" = diag ]; then
   fold() { for f in "$OUT"/*.md; do [ "$f" = "$OUT/tables.md" ] || { cat "$f"; echo; rm "$f"; } >> "$OUT/tables.md"; done
            rm -f "$OUT"/*.json; }
   run 200 bench/bench_eval.py --seeds 1 --variants trainer trainer-scan; fold
-  run 110 bench/profile_train.py --agent pi-hiql --seeds 8 --dtype bfloat16 --chunk 100; fold
   timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
   run 120 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 200 --configs bfloat16:8 bfloat16:8:compute \
       --dataset-dir /tmp/ds --label 'default XLA flags'; fold
+  run 110 bench/profile_train.py --agent pi-hiql --seeds 8 --dtype bfloat16 --chunk 100; fold
   for flags in --xla_gpu_triton_gemm_any=true --xla_gpu_enable_triton_gemm=false --xla_gpu_enable_cublaslt=true; do
     XLA_FLAGS=$flags run 75 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 0 \
         --configs bfloat16:8 --dataset-dir /tmp/ds --label "$flags"; fold
