@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from bench.common import table
-from mjx_gcrl import collect
+from mjx_gcrl import collect, physics
 from mjx_gcrl.config import TrainConfig
 from mjx_gcrl.trainer import Trainer, dataset_from_episodes, eval_keys, seed_keys
 
@@ -81,7 +81,7 @@ def main():
     p.add_argument('--eval-episodes', type=int, default=50)
     p.add_argument('--dtype', default='float32')
     p.add_argument('--num-episodes', type=int, default=None, help='dataset size override (default: the card)')
-    p.add_argument('--solver-loop', default='while', choices=['while', 'scan'],
+    p.add_argument('--solver-loop', default='while', choices=physics.SOLVER_LOOPS,
                    help='TrainConfig.solver_loop for collection and evaluation')
     a = p.parse_args()
     dev = jax.devices()[0].device_kind

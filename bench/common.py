@@ -125,9 +125,6 @@ def op_scope(op_name):
     """The part of an HLO op's JAX path that says what it belongs to, e.g.
     'transpose(jvp(GCActor))' (the actor's backward pass) or 'jvp(GCValue.rep)': the first
     component after the jit / vmap / scan-loop wrappers. '' when the op has no metadata."""
-    skip = ('jit(', 'vmap(', 'while', 'body', 'closed_call', 'cond', 'branch')
-    parts = [p for p in op_name.split('/') if p]
-    for i, p in enumerate(parts):
-        if not p.startswith(skip) or '(' in p and p.startswith('vmap(') and p != 'vmap()':
-            return p if i + 1 < len(parts) else parts[-1]
-    return parts[-1] if parts else ''
+    def wrapper(p):
+        return p in ('vmap()', 'while', 'body', 'closed_call', 'cond') or p.startswith(('jit(', 'branch'))
+    return next((p for p in op_name.split('/') if p and not wrapper(p)), '')

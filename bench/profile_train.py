@@ -74,6 +74,9 @@ def busy_time(events):
     return total
 
 
+CONTROL_OPS = ('while', 'conditional', 'call')  # their own trace events span the ops inside them
+
+
 def report(events, ops, tracks, index, n, wall, title, seeds, top_n):
     """The summary, kernel, HLO-op and scope tables of one profiled chunk of n updates."""
     per = collections.defaultdict(lambda: [0.0, 0])
@@ -99,8 +102,8 @@ def report(events, ops, tracks, index, n, wall, title, seeds, top_n):
     if ops:  # the same time by HLO op (fusion names map back to the optimized HLO)
         per_op = collections.defaultdict(lambda: [0.0, 0])
         for name, _, dur in ops:
-            if index.get(name, {}).get('op') in ('while', 'conditional', 'call'):
-                continue  # a loop's own event spans the ops inside it
+            if index.get(name, {}).get('op') in CONTROL_OPS:
+                continue
             per_op[name][0] += dur
             per_op[name][1] += 1
         op_sum = sum(v[0] for v in per_op.values())
@@ -116,8 +119,8 @@ def report(events, ops, tracks, index, n, wall, title, seeds, top_n):
     per_scope = collections.defaultdict(float)
     for name, _, dur in named:
         ins = index.get(name)
-        if ins and ins['op'] in ('while', 'conditional', 'call'):
-            continue  # a loop's own event spans the ops inside it
+        if ins and ins['op'] in CONTROL_OPS:
+            continue
         per_scope[op_scope(ins['op_name']) if ins else '(not in the HLO: library kernel)'] += dur
     scope_sum = sum(per_scope.values())
     table(f'time by JAX scope, {title}', ['scope', 'us per update', '%'],

@@ -219,13 +219,9 @@ class MazeEnv:
     def __init__(self, cfg: EnvConfig = EnvConfig(), maze: Maze | None = None):
         self.cfg = cfg
         self.maze = maze if maze is not None else mazes.load_maze(cfg.maze)
-        loop = physics.resolve_solver_loop(cfg.solver_loop)
-        if cfg.solver_loop == 'auto' and cfg.integrator != 'rk4':
-            loop = 'while'
-        self.solver_loop = loop  # the loop this env runs: 'while' or 'scan'
-        self.fixed_solver = loop == 'scan'
-        if self.fixed_solver and cfg.integrator != 'rk4':
-            raise ValueError("solver_loop='scan' needs integrator='rk4'")
+        # the loop this env runs: 'while' or 'scan'
+        self.solver_loop = physics.resolve_solver_loop(cfg.solver_loop, integrator=cfg.integrator)
+        self.fixed_solver = self.solver_loop == 'scan'
         if cfg.max_contacts and cfg.body == 'point':
             raise ValueError('max_contacts applies to the ant (the point has one contact per wall box)')
         self.mj_model = self.build_model()

@@ -40,8 +40,8 @@ class LayerNorm(nn.Module):
     as flax's fast variance), then the normalisation, scale and bias run in `dtype`: in
     bfloat16 the normalised tensors and their gradients are bfloat16, where flax's
     LayerNorm computes them in float32 and doubles their bytes (the statistics' inputs and
-    their gradients stay float32). The same parameters
-    ('scale', 'bias', float32) and, in float32, the same function as `flax.linen.LayerNorm`.
+    their gradients stay float32). The same parameters ('scale', 'bias', float32) and, in
+    float32, the same function as `flax.linen.LayerNorm`.
     """
 
     epsilon: float = 1e-6

@@ -127,22 +127,26 @@ def solve_fixed(m, d):
 SOLVER_LOOPS = ('while', 'scan', 'auto')
 
 
-def resolve_solver_loop(solver_loop: str, backend: str | None = None) -> str:
-    """A config's `solver_loop` -> 'while' or 'scan'; refuses unknown names.
+def resolve_solver_loop(solver_loop: str, backend: str | None = None, integrator: str = 'rk4') -> str:
+    """A config's `solver_loop` -> 'while' or 'scan'; refuses unknown names, and 'scan'
+    with an integrator other than RK4 (the only one `step` runs with the fixed solver).
 
     'auto' is 'scan' on a GPU, where MJX's while loop costs a host round trip per
-    iteration, and 'while' elsewhere (on a CPU the loop costs nothing and stops early).
-    `backend`: jax's default backend unless given."""
+    iteration, and 'while' elsewhere (on a CPU the loop costs nothing and stops early) or
+    with Euler. `backend`: jax's default backend unless given."""
     if solver_loop not in SOLVER_LOOPS:
         raise ValueError(f'unknown solver_loop {solver_loop!r}; available: {", ".join(map(repr, SOLVER_LOOPS))}')
+    if solver_loop == 'scan' and integrator != 'rk4':
+        raise ValueError("solver_loop='scan' needs integrator='rk4'")
     if solver_loop != 'auto':
         return solver_loop
-    return 'scan' if (backend or jax.default_backend()) in ('gpu', 'cuda', 'rocm') else 'while'
+    on_gpu = (backend or jax.default_backend()) in ('gpu', 'cuda', 'rocm')
+    return 'scan' if on_gpu and integrator == 'rk4' else 'while'
 
 
-def fixed_solver(solver_loop: str, backend: str | None = None) -> bool:
+def fixed_solver(solver_loop: str, backend: str | None = None, integrator: str = 'rk4') -> bool:
     """A config's `solver_loop` -> the `fixed_solver` flag of `step` (see resolve_solver_loop)."""
-    return resolve_solver_loop(solver_loop, backend) == 'scan'
+    return resolve_solver_loop(solver_loop, backend, integrator) == 'scan'
 
 
 def data_dependent_loops(fn, *args) -> set[str]:
