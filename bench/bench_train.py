@@ -58,7 +58,8 @@ def main():
     p.add_argument('--dataset-dir', default='datasets')
     p.add_argument('--num-episodes', type=int, default=200)
     p.add_argument('--configs', nargs='+', default=['float32:1', 'float32:8', 'bfloat16:8'],
-                   help='dtype:seeds[:norm_dtype], e.g. bfloat16:8:compute (TrainConfig.norm_dtype)')
+                   help='dtype:seeds[:compute][:flat], e.g. bfloat16:8:compute (TrainConfig.norm_dtype compute; '
+                        'flat: TrainConfig.flat_optimizer)')
     p.add_argument('--label', default='', help='what differs in this run (e.g. its XLA_FLAGS), for the table')
     p.add_argument('--out-name', default='bench_train.md')
     a = p.parse_args()
@@ -91,9 +92,12 @@ def main():
             rows.append([agent, 'host loop (baseline)', 'float32', 1, f'{base:,.0f}', f'{base:,.0f}', '1.0x'])
             print(rows[-1], flush=True)
         for spec in a.configs:
-                dtype, s, *norm = spec.split(':')
+                dtype, s, *opts = spec.split(':')
                 s = int(s)
-                cfg = dataclasses.replace(cfg, seeds=s, dtype=dtype, norm_dtype=norm[0] if norm else 'float32')
+                if set(opts) - {'compute', 'flat'}:
+                    raise SystemExit(f'--configs {spec}: options after dtype:seeds are compute and flat')
+                cfg = dataclasses.replace(cfg, seeds=s, dtype=dtype, norm_dtype='compute' if 'compute' in opts else 'float32',
+                                          flat_optimizer='flat' in opts)
                 tr = Trainer(cfg)
                 st = tr.init(seed_keys(cfg), tr.geometry(ds))
                 t0 = time.perf_counter()
@@ -105,7 +109,8 @@ def main():
                 jax.block_until_ready(st)
                 ups = a.chunk / (time.perf_counter() - t0)
                 rows.append([agent, f'scan x{a.chunk} (compile {comp:.0f} s)',
-                             dtype + (' (LayerNorm in bfloat16)' if cfg.norm_dtype == 'compute' else ''), s, f'{ups:,.0f}',
+                             dtype + (' (LayerNorm in bfloat16)' if cfg.norm_dtype == 'compute' else '')
+                             + (' (flat Adam)' if cfg.flat_optimizer else ''), s, f'{ups:,.0f}',
                              f'{ups * s:,.0f}', f'{ups * s / base:.1f}x' if base else '-'])
                 print(rows[-1], flush=True)
     label = f' ({a.label})' if a.label else ''

@@ -67,6 +67,9 @@ class TrainConfig:
     """Dtype of the LayerNorms' elementwise arithmetic: float32 (flax's LayerNorm), or the
     compute dtype (statistics still accumulated in float32; with bfloat16, the normalised
     tensors and their gradients are bfloat16, not float32). Same parameters."""
+    flat_optimizer: bool = False
+    """Run Adam over all parameters raveled into one vector (one elementwise pass instead of
+    one per parameter leaf); the same updates, a different optimiser-state layout."""
     solver_loop: Literal['while', 'scan', 'auto'] = 'while'
     """How the MJX constraint solver iterates in evaluation and dataset generation:
     MJX's while loop, or a fixed-trip masked scan with the same results and no host round
@@ -131,7 +134,8 @@ def presets(cfg: TrainConfig):
     body, maze, kind = parse_env_name(cfg.env)
     is_hiql = cfg.agent.endswith('hiql')
     discount = cfg.discount or (0.995 if maze == 'giant' or body == 'humanoid' else 0.99)
-    over: dict = dict(discount=discount, dtype=cfg.dtype, norm_in_dtype=cfg.norm_dtype == 'compute')
+    over: dict = dict(discount=discount, dtype=cfg.dtype, norm_in_dtype=cfg.norm_dtype == 'compute',
+                      flat_optimizer=cfg.flat_optimizer)
     if cfg.hidden_dims is not None:
         over.update(actor_hidden_dims=tuple(cfg.hidden_dims), value_hidden_dims=tuple(cfg.hidden_dims))
     if kind == 'explore' and is_hiql:

@@ -169,6 +169,26 @@ def test_vmapped_seeds_equal_separate_updates():
             np.testing.assert_allclose(info[k][i], ref_info[k], rtol=1e-4, atol=1e-6, err_msg=k)
 
 
+@pytest.mark.parametrize('name', ['pi-hiql', 'gcivl'])
+def test_flat_optimizer_gives_the_same_updates(name):
+    """flat_optimizer ravels the parameters into one vector for Adam: a different state
+    layout, the same parameters after several steps."""
+    key, batches = jax.random.PRNGKey(6), [make_batch(k) for k in jax.random.split(jax.random.PRNGKey(7), 3)]
+    out = {}
+    for flat in (False, True):
+        cfg = agent_config(name, flat_optimizer=flat, **TINY)
+        agent = jax.jit(lambda k: make_agent(name, k, OBS, ACT, cfg))(key)
+        init = jax.device_get(agent.params)
+        for b in batches:
+            agent, _ = update(agent, b)
+        out[flat] = jax.device_get(agent)
+    assert len(jax.tree_util.tree_leaves(out[True].opt_state)) < len(jax.tree_util.tree_leaves(out[False].opt_state))
+    moved = jax.tree_util.tree_map(lambda a, b: np.abs(a - b).max(), init, out[True].params)
+    assert min(jax.tree_util.tree_leaves(moved)) > 0  # every leaf trained: the comparison is not vacuous
+    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), out[False].params,
+                           out[True].params)
+
+
 def test_gcivl_update_under_jit():
     agent = create_gcivl(jax.random.PRNGKey(4))
     new, info = jax.device_get(jax.jit(lambda a, b: a.update(b))(agent, make_batch(jax.random.PRNGKey(5))))

@@ -12,8 +12,8 @@ import jax.numpy as jnp
 import optax
 
 from mjx_gcrl import eikonal
-from mjx_gcrl.agents.hiql import (actor_info, awr_loss, awr_weights, ivl_value_loss, online_value_and_eikonal, polyak,
-                                  prefixed, trainable)
+from mjx_gcrl.agents.hiql import (actor_info, awr_loss, awr_weights, ivl_value_loss, online_value_and_eikonal, optimizer,
+                                  polyak, prefixed, trainable)
 from mjx_gcrl.eikonal import EikonalConfig, SpeedGeometry
 from mjx_gcrl.networks import GCActor, GCValue
 
@@ -47,6 +47,8 @@ class GCIVLConfig:
     norm_in_dtype: bool = False
     """Run the LayerNorms' elementwise arithmetic in `dtype` (statistics still accumulated in
     float32); off: float32, as flax's LayerNorm. Same parameters either way."""
+    flat_optimizer: bool = False
+    """Run Adam over all parameters raveled into one vector (`optimizer`); same updates."""
 
 
 class GCIVLNetworks(NamedTuple):
@@ -82,7 +84,7 @@ class GCIVLAgent(flax.struct.PyTreeNode):
         value = jax.jit(nets.value.init)(k_value, s, s)['params']
         actor = jax.jit(nets.actor.init)(k_actor, jnp.zeros((1, 2 * obs_dim)))['params']
         params = {'value': value, 'target_value': value, 'actor': actor}
-        opt_state = optax.adam(cfg.lr).init(trainable(params))
+        opt_state = optimizer(cfg).init(trainable(params))
         return cls(params=params, opt_state=opt_state, rng=k_rng, geometry=geometry, config=cfg, nets=nets)
 
     def _value(self, params, s, g):
@@ -121,7 +123,7 @@ class GCIVLAgent(flax.struct.PyTreeNode):
         rng, key = jax.random.split(self.rng)
         params = trainable(self.params)
         grads, info = jax.grad(lambda p: self.total_loss(batch, p, key), has_aux=True)(params)
-        updates, opt_state = optax.adam(self.config.lr).update(grads, self.opt_state, params)
+        updates, opt_state = optimizer(self.config).update(grads, self.opt_state, params)
         params = optax.apply_updates(params, updates)
         target = polyak(params['value'], self.params['target_value'], self.config.tau)
         info['grad_norm'] = optax.tree.norm(grads)

@@ -82,6 +82,15 @@ def trainable(params):
     return {k: v for k, v in params.items() if k != 'target_value'}
 
 
+def optimizer(cfg) -> optax.GradientTransformation:
+    """Adam at `cfg.lr`; with `cfg.flat_optimizer`, over the parameters raveled into one
+    vector (`optax.flatten`): the same arithmetic, as one elementwise pass instead of one
+    per parameter leaf. The optimiser state's layout differs, so checkpoints of one do not
+    restore into the other."""
+    tx = optax.adam(cfg.lr)
+    return optax.flatten(tx) if cfg.flat_optimizer else tx
+
+
 def online_value_and_eikonal(cfg: EikonalConfig, value_net, value_params, batch, geometry, key):
     """V(s, g) of the online value net on (observations, value_goals), and the Eikonal term.
 
@@ -146,6 +155,8 @@ class HIQLConfig:
     norm_in_dtype: bool = False
     """Run the LayerNorms' elementwise arithmetic in `dtype` (statistics still accumulated in
     float32); off: float32, as flax's LayerNorm. Same parameters either way."""
+    flat_optimizer: bool = False
+    """Run Adam over all parameters raveled into one vector (`optimizer`); same updates."""
 
 
 class HIQLNetworks(NamedTuple):
@@ -184,7 +195,7 @@ class HIQLAgent(flax.struct.PyTreeNode):
         low = jax.jit(nets.low_actor.init)(k_low, jnp.zeros((1, obs_dim + cfg.rep_dim)))['params']
         high = jax.jit(nets.high_actor.init)(k_high, jnp.zeros((1, 2 * obs_dim)))['params']
         params = {'value': value, 'target_value': value, 'low_actor': low, 'high_actor': high}
-        opt_state = optax.adam(cfg.lr).init(trainable(params))
+        opt_state = optimizer(cfg).init(trainable(params))
         return cls(params=params, opt_state=opt_state, rng=k_rng, geometry=geometry, config=cfg, nets=nets)
 
     def _value(self, params, s, g):
@@ -262,7 +273,7 @@ class HIQLAgent(flax.struct.PyTreeNode):
         rng, key = jax.random.split(self.rng)
         params = trainable(self.params)
         grads, info = jax.grad(lambda p: self.total_loss(batch, p, key), has_aux=True)(params)
-        updates, opt_state = optax.adam(self.config.lr).update(grads, self.opt_state, params)
+        updates, opt_state = optimizer(self.config).update(grads, self.opt_state, params)
         params = optax.apply_updates(params, updates)
         target = polyak(params['value'], self.params['target_value'], self.config.tau)
         info['grad_norm'] = optax.tree.norm(grads)
