@@ -109,7 +109,7 @@ def main():
                 jax.block_until_ready(st)
                 ups = a.chunk / (time.perf_counter() - t0)
                 rows.append([agent, f'scan x{a.chunk} (compile {comp:.0f} s)',
-                             dtype + (' (LayerNorm in bfloat16)' if cfg.norm_dtype == 'compute' else '')
+                             dtype + (f' (LayerNorm in {dtype})' if cfg.norm_dtype == 'compute' else '')
                              + (' (flat Adam)' if cfg.flat_optimizer else ''), s, f'{ups:,.0f}',
                              f'{ups * s:,.0f}', f'{ups * s / base:.1f}x' if base else '-'])
                 print(rows[-1], flush=True)
