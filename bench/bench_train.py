@@ -58,8 +58,8 @@ def main():
     p.add_argument('--dataset-dir', default='datasets')
     p.add_argument('--num-episodes', type=int, default=200)
     p.add_argument('--configs', nargs='+', default=['float32:1', 'float32:8', 'bfloat16:8'],
-                   help='dtype:seeds[:compute][:flat], e.g. bfloat16:8:compute (TrainConfig.norm_dtype compute; '
-                        'flat: TrainConfig.flat_optimizer)')
+                   help='dtype:seeds[:compute][:flat][:dots], e.g. bfloat16:8:compute '
+                        '(TrainConfig.norm_dtype compute; flat: TrainConfig.flat_optimizer; dots: TrainConfig.remat)')
     p.add_argument('--label', default='', help='what differs in this run (e.g. its XLA_FLAGS), for the table')
     p.add_argument('--out-name', default='bench_train.md')
     a = p.parse_args()
@@ -94,10 +94,10 @@ def main():
         for spec in a.configs:
                 dtype, s, *opts = spec.split(':')
                 s = int(s)
-                if set(opts) - {'compute', 'flat'}:
-                    raise SystemExit(f'--configs {spec}: options after dtype:seeds are compute and flat')
+                if set(opts) - {'compute', 'flat', 'dots'}:
+                    raise SystemExit(f'--configs {spec}: options after dtype:seeds are compute, flat and dots')
                 cfg = dataclasses.replace(cfg, seeds=s, dtype=dtype, norm_dtype='compute' if 'compute' in opts else 'float32',
-                                          flat_optimizer='flat' in opts)
+                                          flat_optimizer='flat' in opts, remat='dots' if 'dots' in opts else 'none')
                 tr = Trainer(cfg)
                 st = tr.init(seed_keys(cfg), tr.geometry(ds))
                 t0 = time.perf_counter()
@@ -110,7 +110,8 @@ def main():
                 ups = a.chunk / (time.perf_counter() - t0)
                 rows.append([agent, f'scan x{a.chunk} (compile {comp:.0f} s)',
                              dtype + (f' (LayerNorm in {dtype})' if cfg.norm_dtype == 'compute' else '')
-                             + (' (flat Adam)' if cfg.flat_optimizer else ''), s, f'{ups:,.0f}',
+                             + (' (flat Adam)' if cfg.flat_optimizer else '')
+                             + (f' (remat {cfg.remat})' if cfg.remat != 'none' else ''), s, f'{ups:,.0f}',
                              f'{ups * s:,.0f}', f'{ups * s / base:.1f}x' if base else '-'])
                 print(rows[-1], flush=True)
     label = f' ({a.label})' if a.label else ''

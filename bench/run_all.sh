@@ -42,7 +42,7 @@ if [ "${1:-}" = diag ]; then
            rm -f "$OUT"/*.json; }
   run 200 bench/bench_eval.py --seeds 1 --variants trainer trainer-scan; fold
   timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
-  run 190 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 200 --configs bfloat16:8 bfloat16:8:compute bfloat16:8:flat bfloat16:8:compute:flat \
+  run 230 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 200 --configs bfloat16:8 bfloat16:8:compute bfloat16:8:flat bfloat16:8:compute:flat bfloat16:8:dots \
       --dataset-dir /tmp/ds --label 'default XLA flags'; fold
   run 110 bench/profile_train.py --agent pi-hiql --seeds 8 --dtype bfloat16 --chunk 100; fold
   for flags in --xla_gpu_triton_gemm_any=true --xla_gpu_enable_triton_gemm=false --xla_gpu_enable_cublaslt=true; do

@@ -70,6 +70,11 @@ class TrainConfig:
     flat_optimizer: bool = False
     """Run Adam over all parameters raveled into one vector (one elementwise pass instead of
     one per parameter leaf); the same updates, a different optimiser-state layout."""
+    remat: Literal['none', 'dots'] = 'none'
+    """Rematerialisation in the update's backward pass: 'none' keeps every residual of the
+    forward pass; 'dots' keeps only matmul outputs and recomputes the elementwise work (GELU,
+    LayerNorm) in the backward pass. The same values; fewer stored activations (more seeds or
+    a larger batch fit in memory) for more arithmetic."""
     solver_loop: Literal['while', 'scan', 'auto'] = 'while'
     """How the MJX constraint solver iterates in evaluation and dataset generation:
     MJX's while loop, or a fixed-trip masked scan with the same results and no host round
@@ -135,7 +140,7 @@ def presets(cfg: TrainConfig):
     is_hiql = cfg.agent.endswith('hiql')
     discount = cfg.discount or (0.995 if maze == 'giant' or body == 'humanoid' else 0.99)
     over: dict = dict(discount=discount, dtype=cfg.dtype, norm_in_dtype=cfg.norm_dtype == 'compute',
-                      flat_optimizer=cfg.flat_optimizer)
+                      flat_optimizer=cfg.flat_optimizer, remat=cfg.remat)
     if cfg.hidden_dims is not None:
         over.update(actor_hidden_dims=tuple(cfg.hidden_dims), value_hidden_dims=tuple(cfg.hidden_dims))
     if kind == 'explore' and is_hiql:

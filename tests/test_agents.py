@@ -170,23 +170,31 @@ def test_vmapped_seeds_equal_separate_updates():
 
 
 @pytest.mark.parametrize('name', ['pi-hiql', 'gcivl'])
-def test_flat_optimizer_gives_the_same_updates(name):
-    """flat_optimizer ravels the parameters into one vector for Adam: a different state
-    layout, the same parameters after several steps."""
+def test_update_options_give_the_same_updates(name):
+    """flat_optimizer (Adam over one raveled vector: a different state layout) and remat='dots'
+    (elementwise work recomputed in the backward pass) change how an update runs, not what
+    it computes: the same parameters after several steps."""
     key, batches = jax.random.PRNGKey(6), [make_batch(k) for k in jax.random.split(jax.random.PRNGKey(7), 3)]
     out = {}
-    for flat in (False, True):
-        cfg = agent_config(name, flat_optimizer=flat, **TINY)
+    for opts in ({}, {'flat_optimizer': True}, {'remat': 'dots'}):
+        cfg = agent_config(name, **opts, **TINY)
         agent = jax.jit(lambda k: make_agent(name, k, OBS, ACT, cfg))(key)
         init = jax.device_get(agent.params)
         for b in batches:
-            agent, _ = update(agent, b)
-        out[flat] = jax.device_get(agent)
-    assert len(jax.tree_util.tree_leaves(out[True].opt_state)) < len(jax.tree_util.tree_leaves(out[False].opt_state))
-    moved = jax.tree_util.tree_map(lambda a, b: np.abs(a - b).max(), init, out[True].params)
+            agent, info = update(agent, b)
+        out[tuple(opts)] = jax.device_get((agent, info))
+    base, base_info = out[()]
+    flat = out[('flat_optimizer',)][0]
+    assert len(jax.tree_util.tree_leaves(flat.opt_state)) < len(jax.tree_util.tree_leaves(base.opt_state))
+    moved = jax.tree_util.tree_map(lambda a, b: np.abs(a - b).max(), init, base.params)
     assert min(jax.tree_util.tree_leaves(moved)) > 0  # every leaf trained: the comparison is not vacuous
-    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), out[False].params,
-                           out[True].params)
+    for opts, (agent, info) in out.items():
+        jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, err_msg=str(opts)),
+                               base.params, agent.params)
+        for k in base_info:
+            np.testing.assert_allclose(info[k], base_info[k], rtol=1e-5, atol=1e-6, err_msg=f'{opts} {k}')
+    with pytest.raises(ValueError, match="unknown remat 'all'.*'dots'"):
+        update(jax.jit(lambda k: make_agent(name, k, OBS, ACT, agent_config(name, remat='all', **TINY)))(key), batches[0])
 
 
 def test_gcivl_update_under_jit():

@@ -12,8 +12,8 @@ import jax.numpy as jnp
 import optax
 
 from mjx_gcrl import eikonal
-from mjx_gcrl.agents.hiql import (actor_info, awr_loss, awr_weights, ivl_value_loss, online_value_and_eikonal, optimizer,
-                                  polyak, prefixed, trainable)
+from mjx_gcrl.agents.hiql import (actor_info, awr_loss, awr_weights, ivl_value_loss, loss_grad, online_value_and_eikonal,
+                                  optimizer, polyak, prefixed, trainable)
 from mjx_gcrl.eikonal import EikonalConfig, SpeedGeometry
 from mjx_gcrl.networks import GCActor, GCValue
 
@@ -49,6 +49,8 @@ class GCIVLConfig:
     float32); off: float32, as flax's LayerNorm. Same parameters either way."""
     flat_optimizer: bool = False
     """Run Adam over all parameters raveled into one vector (`optimizer`); same updates."""
+    remat: str = 'none'
+    """Rematerialisation of the loss's backward pass: 'none' or 'dots' (`loss_grad`)."""
 
 
 class GCIVLNetworks(NamedTuple):
@@ -122,7 +124,7 @@ class GCIVLAgent(flax.struct.PyTreeNode):
     def update(self, batch):
         rng, key = jax.random.split(self.rng)
         params = trainable(self.params)
-        grads, info = jax.grad(lambda p: self.total_loss(batch, p, key), has_aux=True)(params)
+        grads, info = loss_grad(self.config, lambda p: self.total_loss(batch, p, key), params)
         updates, opt_state = optimizer(self.config).update(grads, self.opt_state, params)
         params = optax.apply_updates(params, updates)
         target = polyak(params['value'], self.params['target_value'], self.config.tau)

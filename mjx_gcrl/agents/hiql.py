@@ -82,6 +82,21 @@ def trainable(params):
     return {k: v for k, v in params.items() if k != 'target_value'}
 
 
+REMAT_POLICIES = {'none': None, 'dots': 'dots_saveable'}
+
+
+def loss_grad(cfg, loss_fn, params):
+    """grad of `loss_fn(params) -> (loss, info)` with `cfg.remat`'s rematerialisation:
+    'none' keeps every residual the forward pass makes for the backward one; 'dots' keeps only
+    matmul outputs and recomputes the elementwise work (GELU, LayerNorm) inside the backward
+    pass. The same values; fewer stored activations for more arithmetic."""
+    if cfg.remat not in REMAT_POLICIES:
+        raise ValueError(f'unknown remat {cfg.remat!r}; available: {", ".join(map(repr, REMAT_POLICIES))}')
+    if cfg.remat != 'none':
+        loss_fn = jax.checkpoint(loss_fn, policy=getattr(jax.checkpoint_policies, REMAT_POLICIES[cfg.remat]))
+    return jax.grad(loss_fn, has_aux=True)(params)
+
+
 def optimizer(cfg) -> optax.GradientTransformation:
     """Adam at `cfg.lr`; with `cfg.flat_optimizer`, over the parameters raveled into one
     vector (`optax.flatten`): the same arithmetic, as one elementwise pass instead of one
@@ -157,6 +172,8 @@ class HIQLConfig:
     float32); off: float32, as flax's LayerNorm. Same parameters either way."""
     flat_optimizer: bool = False
     """Run Adam over all parameters raveled into one vector (`optimizer`); same updates."""
+    remat: str = 'none'
+    """Rematerialisation of the loss's backward pass: 'none' or 'dots' (`loss_grad`)."""
 
 
 class HIQLNetworks(NamedTuple):
@@ -272,7 +289,7 @@ class HIQLAgent(flax.struct.PyTreeNode):
     def update(self, batch):
         rng, key = jax.random.split(self.rng)
         params = trainable(self.params)
-        grads, info = jax.grad(lambda p: self.total_loss(batch, p, key), has_aux=True)(params)
+        grads, info = loss_grad(self.config, lambda p: self.total_loss(batch, p, key), params)
         updates, opt_state = optimizer(self.config).update(grads, self.opt_state, params)
         params = optax.apply_updates(params, updates)
         target = polyak(params['value'], self.params['target_value'], self.config.tau)
