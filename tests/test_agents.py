@@ -179,7 +179,8 @@ def test_update_options_give_the_same_updates(name):
     for opts in ({}, {'flat_optimizer': True}, {'remat': 'dots'}):
         cfg = agent_config(name, **opts, **TINY)
         agent = jax.jit(lambda k: make_agent(name, k, OBS, ACT, cfg))(key)
-        init = jax.device_get(agent.params)
+        if not opts:
+            init = jax.device_get(agent.params)
         for b in batches:
             agent, info = update(agent, b)
         out[tuple(opts)] = jax.device_get((agent, info))
@@ -193,8 +194,8 @@ def test_update_options_give_the_same_updates(name):
                                base.params, agent.params)
         for k in base_info:
             np.testing.assert_allclose(info[k], base_info[k], rtol=1e-5, atol=1e-6, err_msg=f'{opts} {k}')
-    with pytest.raises(ValueError, match="unknown remat 'all'.*'dots'"):
-        update(jax.jit(lambda k: make_agent(name, k, OBS, ACT, agent_config(name, remat='all', **TINY)))(key), batches[0])
+    with pytest.raises(ValueError, match="unknown remat 'all'.*'dots'"):  # refused when the config is made
+        agent_config(name, remat='all')
 
 
 def test_gcivl_update_under_jit():

@@ -12,8 +12,8 @@ import jax.numpy as jnp
 import optax
 
 from mjx_gcrl import eikonal
-from mjx_gcrl.agents.hiql import (actor_info, awr_loss, awr_weights, ivl_value_loss, loss_grad, online_value_and_eikonal,
-                                  optimizer, polyak, prefixed, trainable)
+from mjx_gcrl.agents.hiql import (actor_info, awr_loss, awr_weights, check_remat, ivl_value_loss, loss_grad,
+                                  online_value_and_eikonal, optimizer, polyak, prefixed, trainable)
 from mjx_gcrl.eikonal import EikonalConfig, SpeedGeometry
 from mjx_gcrl.networks import GCActor, GCValue
 
@@ -51,6 +51,9 @@ class GCIVLConfig:
     """Run Adam over all parameters raveled into one vector (`optimizer`); same updates."""
     remat: str = 'none'
     """Rematerialisation of the loss's backward pass: 'none' or 'dots' (`loss_grad`)."""
+
+    def __post_init__(self):
+        check_remat(self.remat)
 
 
 class GCIVLNetworks(NamedTuple):

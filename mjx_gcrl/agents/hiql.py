@@ -82,7 +82,13 @@ def trainable(params):
     return {k: v for k, v in params.items() if k != 'target_value'}
 
 
-REMAT_POLICIES = {'none': None, 'dots': 'dots_saveable'}
+REMAT_POLICIES = {'none': None, 'dots': jax.checkpoint_policies.dots_saveable}
+
+
+def check_remat(remat: str):
+    """Agent configs call this on construction: an unknown name is refused before anything compiles."""
+    if remat not in REMAT_POLICIES:
+        raise ValueError(f'unknown remat {remat!r}; available: {", ".join(map(repr, REMAT_POLICIES))}')
 
 
 def loss_grad(cfg, loss_fn, params):
@@ -90,10 +96,9 @@ def loss_grad(cfg, loss_fn, params):
     'none' keeps every residual the forward pass makes for the backward one; 'dots' keeps only
     matmul outputs and recomputes the elementwise work (GELU, LayerNorm) inside the backward
     pass. The same values; fewer stored activations for more arithmetic."""
-    if cfg.remat not in REMAT_POLICIES:
-        raise ValueError(f'unknown remat {cfg.remat!r}; available: {", ".join(map(repr, REMAT_POLICIES))}')
-    if cfg.remat != 'none':
-        loss_fn = jax.checkpoint(loss_fn, policy=getattr(jax.checkpoint_policies, REMAT_POLICIES[cfg.remat]))
+    policy = REMAT_POLICIES[cfg.remat]
+    if policy is not None:
+        loss_fn = jax.checkpoint(loss_fn, policy=policy)
     return jax.grad(loss_fn, has_aux=True)(params)
 
 
@@ -174,6 +179,9 @@ class HIQLConfig:
     """Run Adam over all parameters raveled into one vector (`optimizer`); same updates."""
     remat: str = 'none'
     """Rematerialisation of the loss's backward pass: 'none' or 'dots' (`loss_grad`)."""
+
+    def __post_init__(self):
+        check_remat(self.remat)
 
 
 class HIQLNetworks(NamedTuple):
