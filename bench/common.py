@@ -29,11 +29,18 @@ def table(title, header, rows, out_name=None):
     print(text, flush=True)
     out = os.environ.get('OUT')
     if out and out_name:
-        with open(os.path.join(out, out_name), 'w') as f:
-            f.write(text + '\n')
-        with open(os.path.join(out, out_name.replace('.md', '.json')), 'w') as f:
-            json.dump(dict(title=title, header=header, rows=rows, device=str(jax.devices()[0])), f, indent=1)
+        _write_atomic(os.path.join(out, out_name), text + '\n')
+        _write_atomic(os.path.join(out, out_name.replace('.md', '.json')),
+                      json.dumps(dict(title=title, header=header, rows=rows, device=str(jax.devices()[0])), indent=1))
     return text
+
+
+def _write_atomic(path, text):
+    # A run killed at its time limit leaves the previous table whole, never half of one.
+    tmp = path + '.tmp'
+    with open(tmp, 'w') as f:
+        f.write(text)
+    os.replace(tmp, path)
 
 
 def ogbench_locomaze():

@@ -51,14 +51,16 @@ def main():
                      ' '.join(f'{100 * x:.0f}' for x in per_task[-1].mean(0)),
                      ' '.join(f'{100 * x:.0f}' for x in curve.mean(1))])
         print(rows[-1], flush=True)
-    table(f'full protocol on {a.env} in one program per agent ({jax.devices()[0].device_kind}): dataset collection + '
-          f'{a.train_steps} updates + eval every {a.eval_interval} ({a.eval_episodes} episodes x 5 tasks)',
-          ['agent', 'seeds', 'updates', 'compile s', 'run s', 'seed-upd/s', 'final success %', 'per task %',
-           'curve %'], rows, 'protocol.md')
-    if os.environ.get('OUT'):
-        with open(os.path.join(os.environ['OUT'], 'protocol_full.json'), 'w') as f:
-            json.dump(full, f)
-
+        # after every agent: a call cut off at its limit keeps the agents that finished
+        table(f'full protocol on {a.env} in one program per agent ({jax.devices()[0].device_kind}): dataset '
+              f'collection + {a.train_steps} updates + eval every {a.eval_interval} ({a.eval_episodes} episodes x 5 tasks)',
+              ['agent', 'seeds', 'updates', 'compile s', 'run s', 'seed-upd/s', 'final success %', 'per task %',
+               'curve %'], rows, 'protocol.md')
+        if os.environ.get('OUT'):
+            path = os.path.join(os.environ['OUT'], 'protocol_full.json')
+            with open(path + '.tmp', 'w') as f:
+                json.dump(full, f)
+            os.replace(path + '.tmp', path)
 
 if __name__ == '__main__':
     main()

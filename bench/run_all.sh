@@ -2,7 +2,7 @@
 # Every GPU benchmark of bench/, sized to fit one 10-minute device command; tables go to $OUT.
 # On the device machine (after the wheel install line of ../shared/device/wheelhouse.sh):
 #   bash bench/run_all.sh            # collect, train, eval, a kernel profile of training: ~7 min on an H100
-#   bash bench/run_all.sh protocol   # the full protocol, as many updates as PROTOCOL_STEPS says
+#   bash bench/run_all.sh protocol   # the full protocol, as many updates as PROTOCOL_STEPS says (PROTOCOL_AGENTS, _SEEDS, _DTYPE)
 #   bash bench/run_all.sh eval       # evaluation split into its parts (seed vmap, policy, physics, unrolled substeps): ~5 min
 #   bash bench/run_all.sh ant        # ant parity (float32 matmuls), 1M ant collection, expert + oracle success
 #   bash bench/run_all.sh loops      # MJX's solver while loop against EnvConfig.solver_loop='scan': eval, collect, ant (~9 min)
@@ -13,8 +13,10 @@ export XLA_PYTHON_CLIENT_PREALLOCATE=false
 OUT=${OUT:-bench/out}; mkdir -p "$OUT"; export OUT
 run() { local t=$1; shift; echo "+ $*"; timeout "$t" python3 "$@" 2>&1 | grep -v -i 'warp' | tee -a "$OUT/bench.log" | tail -12; }
 if [ "${1:-}" = protocol ]; then
-  run 580 bench/protocol.py --seeds "${PROTOCOL_SEEDS:-4}" --train-steps "${PROTOCOL_STEPS:-100000}" \
-      --eval-interval "${PROTOCOL_EVAL:-50000}" --log-interval 10000
+  # one row per agent, written as each agent ends: PROTOCOL_AGENTS="pi-hiql" gives one a whole call
+  run 580 bench/protocol.py --agents ${PROTOCOL_AGENTS:-pi-hiql hiql} --seeds "${PROTOCOL_SEEDS:-4}" \
+      --train-steps "${PROTOCOL_STEPS:-100000}" --eval-interval "${PROTOCOL_EVAL:-50000}" --log-interval 10000 \
+      --dtype "${PROTOCOL_DTYPE:-float32}"
   exit
 fi
 nvidia-smi --query-gpu=name --format=csv,noheader
