@@ -29,16 +29,14 @@ import numpy as np
 from bench.common import table
 from mjx_gcrl import collect, physics
 from mjx_gcrl.config import TrainConfig
+from mjx_gcrl.runner import atomic_write
 from mjx_gcrl.trainer import Trainer, dataset_from_episodes, eval_keys, seed_keys
 
 
 def _save(name, obj):
     out = os.environ.get('OUT')
     if out:
-        tmp = os.path.join(out, name + '.tmp')
-        with open(tmp, 'w') as f:
-            json.dump(obj, f, indent=1)
-        os.replace(tmp, os.path.join(out, name))
+        atomic_write(os.path.join(out, name), json.dumps(obj, indent=1))
 
 
 def abstract(tree):

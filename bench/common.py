@@ -6,6 +6,8 @@ import time
 
 import jax
 
+from mjx_gcrl.runner import atomic_write
+
 
 def timed(fn, *args, repeats=1):
     """(first_call_seconds incl. compile, best steady-state seconds, result)."""
@@ -29,18 +31,11 @@ def table(title, header, rows, out_name=None):
     print(text, flush=True)
     out = os.environ.get('OUT')
     if out and out_name:
-        _write_atomic(os.path.join(out, out_name), text + '\n')
-        _write_atomic(os.path.join(out, out_name.replace('.md', '.json')),
-                      json.dumps(dict(title=title, header=header, rows=rows, device=str(jax.devices()[0])), indent=1))
+        # atomic: a run killed at its time limit leaves the previous table whole, never half of one
+        atomic_write(os.path.join(out, out_name), text + '\n')
+        atomic_write(os.path.join(out, out_name.replace('.md', '.json')),
+                     json.dumps(dict(title=title, header=header, rows=rows, device=str(jax.devices()[0])), indent=1))
     return text
-
-
-def _write_atomic(path, text):
-    # A run killed at its time limit leaves the previous table whole, never half of one.
-    tmp = path + '.tmp'
-    with open(tmp, 'w') as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 def ogbench_locomaze():

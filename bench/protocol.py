@@ -14,6 +14,7 @@ import numpy as np
 
 from bench.common import table
 from mjx_gcrl.config import TrainConfig
+from mjx_gcrl.runner import atomic_write
 from mjx_gcrl.trainer import make_train, seed_keys
 
 
@@ -57,10 +58,8 @@ def main():
               ['agent', 'seeds', 'updates', 'compile s', 'run s', 'seed-upd/s', 'final success %', 'per task %',
                'curve %'], rows, 'protocol.md')
         if os.environ.get('OUT'):
-            path = os.path.join(os.environ['OUT'], 'protocol_full.json')
-            with open(path + '.tmp', 'w') as f:
-                json.dump(full, f)
-            os.replace(path + '.tmp', path)
+            atomic_write(os.path.join(os.environ['OUT'], 'protocol_full.json'), json.dumps(full))
+
 
 if __name__ == '__main__':
     main()
