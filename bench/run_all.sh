@@ -42,7 +42,8 @@ if [ "${1:-}" = diag ]; then
   # the device tool brings back 8 files at most: fold each step's tables into tables.md as it ends
   fold() { for f in "$OUT"/*.md; do [ "$f" = "$OUT/tables.md" ] || { cat "$f"; echo; rm "$f"; } >> "$OUT/tables.md"; done
            rm -f "$OUT"/*.json; }
-  run 200 bench/bench_eval.py --seeds 1 --variants trainer trainer-scan; fold
+  # DIAG_EVAL=0 skips bar 3 (asked for alone first where machines are being taken back)
+  [ "${DIAG_EVAL:-1}" = 0 ] || { run 200 bench/bench_eval.py --seeds 1 --variants trainer trainer-scan; fold; }
   timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
   run 230 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 200 --configs bfloat16:8 bfloat16:8:compute bfloat16:8:flat bfloat16:8:compute:flat bfloat16:8:dots \
       --dataset-dir /tmp/ds --label 'default XLA flags'; fold
