@@ -6,6 +6,7 @@
 #   bash bench/run_all.sh eval       # evaluation split into its parts (seed vmap, policy, physics, unrolled substeps): ~5 min
 #   bash bench/run_all.sh ant        # ant parity (float32 matmuls), 1M ant collection, expert + oracle success
 #   bash bench/run_all.sh loops      # MJX's solver while loop against EnvConfig.solver_loop='scan': eval, collect, ant (~9 min)
+#   bash bench/run_all.sh quick      # bar 3 under both solver loops, then training with the LayerNorm / Adam options beside the host loop (~6 min)
 #   bash bench/run_all.sh diag       # bar 3 under both solver loops; the training kernels mapped to the HLO; training under XLA flags (~8 min)
 #   bash bench/run_all.sh ant-train  # HIQL beside Pi-HIQL on antmaze-large-navigate (ENV=... for another), 4 seeds
 set -u
@@ -36,6 +37,16 @@ if [ "${1:-}" = loops ]; then
   run 110 bench/bench_ant.py --layouts medium --batch 1024 --walls local --steps 20 --ogbench-steps 0 \
       --solver-loops while scan --diagnose
   rm -f "$OUT"/*.json  # the device tool brings back 8 files at most: the .md tables and bench.log
+  exit
+fi
+if [ "${1:-}" = quick ]; then
+  # diag cut to what the bars need (~6 min): bar 3 under both solver loops, then training
+  # beside the host loop with and without the LayerNorm / Adam options; tables as each ends
+  run 200 bench/bench_eval.py --seeds 1 --variants trainer-scan trainer
+  timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
+  run 230 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 200 --configs bfloat16:8 bfloat16:8:compute:flat bfloat16:8:compute bfloat16:8:flat \
+      --dataset-dir /tmp/ds --label 'default XLA flags'
+  rm -f "$OUT"/*.json
   exit
 fi
 if [ "${1:-}" = diag ]; then
