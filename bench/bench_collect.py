@@ -45,7 +45,8 @@ def main():
     p.add_argument('--unroll', nargs='+', type=int, default=[0])
     p.add_argument('--steps', type=int, default=None, help='override the episode length (time scales linearly)')
     p.add_argument('--solvers', nargs='+', default=['default'],
-                   help="MJX solver budgets 'iterations:ls_iterations' ('default': the body's; OGBench's XML: 100:50)")
+                   help="MJX solver budgets 'iterations:ls_iterations[:unrolled]' ('default': the body's; OGBench's "
+                        "XML: 100:50; ':unrolled': the line search unrolled, EnvConfig.unroll_line_search)")
     p.add_argument('--solver-loops', nargs='+', default=['while'], choices=['while', 'scan'],
                    help="EnvConfig.solver_loop: MJX's while loop, or a fixed-trip masked scan (same results)")
     a = p.parse_args()
@@ -64,15 +65,18 @@ def main():
             sps = None
     for walls, integ, unroll, solver, loop in itertools.product(a.walls, a.integrators, a.unroll, a.solvers,
                                                                 a.solver_loops):
-        it, ls = (None, None) if solver == 'default' else map(int, solver.split(':'))
+        parts = solver.split(':')
+        unrolled = parts[-1] == 'unrolled'
+        it, ls = (None, None) if parts[0] == 'default' else map(int, parts[:2])
         env = make_env(EnvConfig(body=recipe.body, maze=recipe.maze, walls=walls, integrator=integ, unroll_substeps=bool(unroll),
-                                solver_iterations=it, ls_iterations=ls, solver_loop=loop))
+                                solver_iterations=it, ls_iterations=ls, solver_loop=loop, unroll_line_search=unrolled))
         fn = jax.jit(collect.make_collect_episodes(env, recipe))
         keys = jax.random.split(jax.random.PRNGKey(0), n)
         first, best, out = timed(fn, keys, repeats=a.repeats)
         tps = n * recipe.episode_steps / best
         name = f'MJX walls={walls} {integ} solver {env.mj_model.opt.iterations}/{env.mj_model.opt.ls_iterations}'
         name += f' ({loop} loop)' if len(a.solver_loops) > 1 or loop != 'while' else ''
+        name += ', line search unrolled' if unrolled else ''
         rows.append([name + (' unrolled' if unroll else ''), len(env.mj_model.geom_bodyid), f'{first - best:.1f}',
                      f'{best:.2f}', f'{tps:,.0f}', f'{tps / sps:.1f}x' if sps else '-'])
         print(rows[-1], flush=True)

@@ -9,6 +9,9 @@ Variants (each its own compiled program, timed on the same device in the same ru
   zero     the same rollout with a zero action: the physics and bookkeeping alone
   unroll   `agent` on an env with `EnvConfig.unroll_substeps` (the 5 substeps unrolled)
   trainer-scan  `trainer` with `TrainConfig.solver_loop='scan'` (the program train.py --solver-loop scan runs)
+  trainer-unrolled  `trainer` with the line search unrolled (EnvConfig.unroll_line_search)
+  trainer-ls8   `trainer` with 8 line-search steps per Newton iteration: the program `trainer`
+                was before session 11, the baseline of the 3-step default
   scan     `agent` on an env with `EnvConfig.solver_loop='scan'` (no data-dependent loop)
   zero-scan  `zero` on that env
 `agent - zero` is what the policy costs per rollout; `trainer - agent` what the seed vmap costs.
@@ -26,7 +29,8 @@ from mjx_gcrl.config import TrainConfig
 from mjx_gcrl.env import make_env
 from mjx_gcrl.trainer import Trainer, eval_keys, seed_keys
 
-VARIANTS = ('trainer', 'agent', 'zero', 'unroll', 'trainer-scan', 'scan', 'zero-scan')
+VARIANTS = ('trainer', 'agent', 'zero', 'unroll', 'trainer-scan', 'scan', 'zero-scan', 'trainer-ls8',
+            'trainer-unrolled')
 
 
 def variant_fn(name, tr, states, episodes):
@@ -36,6 +40,12 @@ def variant_fn(name, tr, states, episodes):
         return tr.evaluate, (states, keys)
     if name == 'trainer-scan':
         return Trainer(dataclasses.replace(tr.cfg, solver_loop='scan')).evaluate, (states, keys)
+    if name in ('trainer-ls8', 'trainer-unrolled'):
+        other = Trainer(tr.cfg)
+        other.env = make_env(dataclasses.replace(tr.env.cfg, **(
+            dict(ls_iterations=8) if name == 'trainer-ls8' else dict(unroll_line_search=True))))
+        other._eval = evaluate.make_evaluate(other.env, episodes)  # read when evaluate is first traced
+        return other.evaluate, (states, keys)
     env = tr.env
     if name == 'unroll':
         env = make_env(dataclasses.replace(tr.env.cfg, unroll_substeps=True))

@@ -31,6 +31,7 @@ def table(title, header, rows, out_name=None):
     print(text, flush=True)
     out = os.environ.get('OUT')
     if out and out_name:
+        os.makedirs(out, exist_ok=True)
         # atomic: a run killed at its time limit leaves the previous table whole, never half of one
         atomic_write(os.path.join(out, out_name), text + '\n')
         atomic_write(os.path.join(out, out_name.replace('.md', '.json')),
@@ -109,6 +110,10 @@ def hlo_index(text):
             shape=re.sub(r'\{[^}]*\}', '', shape), op=op, operands=operands,
             op_name=meta.group(1) if meta else '',
             source=f'{os.path.basename(src.group(1))}:{src.group(2)}' if src else '')
+    # GPU kernels are named after their fusion with '.' turned into '_' (the instruction
+    # input_add_reduce_fusion.8 runs as the kernel input_add_reduce_fusion_8)
+    for name in list(index):
+        index.setdefault(name.replace('.', '_'), index[name])
     return index
 
 

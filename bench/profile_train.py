@@ -129,6 +129,22 @@ def report(events, ops, tracks, index, n, wall, title, seeds, top_n):
     return per, busy
 
 
+def remap(kernels_md, hlo_gz):
+    """A kernel table of an earlier run with its HLO column (re)filled from the HLO it saved."""
+    with gzip.open(hlo_gz, 'rt') as f:
+        index = hlo_index(f.read())
+    lines = open(kernels_md).read().splitlines()
+    title, header = lines[0].removeprefix('## '), [c.strip() for c in lines[1].strip('|').split('|')]
+    rows = []
+    for line in lines[3:]:
+        cells = [c.strip() for c in line.strip('|').split('|')]
+        if len(cells) >= 4:
+            ins = index.get(cells[0])
+            rows.append(cells[:4] + [describe_op(index, cells[0], width=90)]
+                        + [op_scope(ins['op_name']) if ins else '(library kernel)'])
+    table(title, header[:5] + ['scope'], rows)
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument('--env', default='pointmaze-medium-navigate')
@@ -140,7 +156,12 @@ def main():
     p.add_argument('--num-episodes', type=int, default=100, help='episodes of the in-memory dataset')
     p.add_argument('--top', type=int, default=25)
     p.add_argument('--trace-dir', default=None, help='keep the profiler trace here (default: a temporary folder)')
+    p.add_argument('--remap', nargs=2, metavar=('KERNELS_MD', 'HLO_TXT_GZ'), default=None,
+                   help='no profiling: fill the HLO column of a kernel table written by an earlier run '
+                        'from the optimized HLO it saved beside it, and print it')
     a = p.parse_args()
+    if a.remap:
+        return remap(*a.remap)
     out = os.environ.get('OUT') or 'bench/out'
     os.makedirs(out, exist_ok=True)
     ds = data.dataset_from_arrays(collect.collect(collect.load_recipe(a.env), num_episodes=a.num_episodes))

@@ -6,7 +6,7 @@
 #   bash bench/run_all.sh eval       # evaluation split into its parts (seed vmap, policy, physics, unrolled substeps): ~5 min
 #   bash bench/run_all.sh ant        # ant parity (float32 matmuls), 1M ant collection, expert + oracle success
 #   bash bench/run_all.sh loops      # MJX's solver while loop against EnvConfig.solver_loop='scan': eval, collect, ant (~9 min)
-#   bash bench/run_all.sh quick      # bar 3 under both solver loops, then training with the LayerNorm / Adam options beside the host loop (~6 min)
+#   bash bench/run_all.sh quick      # bars 3, 1 and 2, each beside its baseline (~6 min)
 #   bash bench/run_all.sh diag       # bar 3 under both solver loops; the training kernels mapped to the HLO; training under XLA flags (~8 min)
 #   bash bench/run_all.sh ant-train  # HIQL beside Pi-HIQL on antmaze-large-navigate (ENV=... for another), 4 seeds
 set -u
@@ -40,11 +40,13 @@ if [ "${1:-}" = loops ]; then
   exit
 fi
 if [ "${1:-}" = quick ]; then
-  # diag cut to what the bars need (~6 min): bar 3 under both solver loops, then training
-  # beside the host loop with and without the LayerNorm / Adam options; tables as each ends
-  run 200 bench/bench_eval.py --seeds 1 --variants trainer-scan trainer
+  # what the bars need (~7 min), each beside its baseline, tables as each step ends: bar 3
+  # beside the session-10 program (8 line-search steps) and with the line search unrolled;
+  # bar 1 likewise, with the ogbench loop; bar 2, training beside the host loop
+  run 260 bench/bench_eval.py --seeds 1 --variants trainer trainer-ls8 trainer-unrolled
+  run 150 bench/bench_collect.py --walls local --repeats 1 --ogbench-steps 5000 --solvers default 4:8 4:3:unrolled
   timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
-  run 230 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 200 --configs bfloat16:8 bfloat16:8:compute:flat bfloat16:8:compute bfloat16:8:flat \
+  run 150 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 200 --configs bfloat16:8 bfloat16:8:compute \
       --dataset-dir /tmp/ds --label 'default XLA flags'
   rm -f "$OUT"/*.json
   exit
@@ -61,7 +63,7 @@ if [ "${1:-}" = diag ]; then
   run 110 bench/profile_train.py --agent pi-hiql --seeds 8 --dtype bfloat16 --chunk 100; fold
   for flags in --xla_gpu_triton_gemm_any=true --xla_gpu_enable_triton_gemm=false --xla_gpu_enable_cublaslt=true; do
     XLA_FLAGS=$flags run 75 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 0 \
-        --configs bfloat16:8 --dataset-dir /tmp/ds --label "$flags"; fold
+        --configs bfloat16:8 --dataset-dir /tmp/ds --label="$flags"; fold
   done
   exit
 fi

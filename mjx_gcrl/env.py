@@ -69,6 +69,10 @@ class EnvConfig:
     ls_iterations: int | None = None
     """Line-search iterations per solver iteration in MJX (None: the body's
     `mjx_ls_iterations`; OGBench's XML has 50)."""
+    unroll_line_search: bool = False
+    """Trace MJX's line search unrolled (`physics.unrolled_line_search`): the same results,
+    less than half the GPU kernels per Newton iteration (`bench/gpu_hlo.py --program eval`),
+    but 2x slower on a CPU and a longer compile. Off: MJX's scanned loop. Untimed on a GPU."""
     max_contacts: int | None = None
     """Contacts MJX keeps per env, the deepest first (MJX's max_contact_points; ant only).
     None: the body's `mjx_max_contacts`; 0: all of them."""
@@ -209,12 +213,14 @@ class MazeEnv:
     act_dim = 2
     success_radius = 1.0
     num_random_reset_steps = 5
-    # Solver budget of the MJX model. For the point, 4 Newton iterations with 8 line-search
-    # steps give the same trajectories as OGBench's 100 / 50 (max |dxy| vs the ogbench env
-    # 3.65e-5 over 16 x 200 steps either way; 3 / 4 gives 4.2e-4, 2 / 4 gives 1.8e-2) and
-    # run 3.8x faster on the CPU. The C-engine model keeps OGBench's settings.
+    # Solver budget of the MJX model. For the point, 4 Newton iterations with 3 line-search
+    # steps give the same trajectories as OGBench's 100 / 50 and as 4 / 8 (max |dxy| against
+    # the ogbench env over 32 x 200 steps: 1.0e-4 on medium, 1.2e-4 on giant, for 8, 4 and 3
+    # line-search steps alike; 2 steps: 2.1e-3 on medium; `bench/bench_solver.py`). Under
+    # vmap every line-search step runs for every world, so 3 instead of 8 halves the GPU
+    # kernels of each Newton iteration. The C-engine model keeps OGBench's settings.
     mjx_solver_iterations: int | None = 4
-    mjx_ls_iterations: int | None = 8
+    mjx_ls_iterations: int | None = 3
 
     def __init__(self, cfg: EnvConfig = EnvConfig(), maze: Maze | None = None):
         self.cfg = cfg
@@ -279,7 +285,7 @@ class MazeEnv:
     def _substeps(self, data):
         # Full float32 matmuls: GPUs otherwise run float32 dots as TF32 (10-bit mantissa),
         # which puts the ant 0.28 (median) off the C engine after 20 steps on an H100.
-        with jax.default_matmul_precision('highest'):
+        with jax.default_matmul_precision('highest'), physics.unrolled_line_search(self.cfg.unroll_line_search):
             if self.cfg.unroll_substeps:
                 for _ in range(self.frame_skip):
                     data = self.mjx_step(data)

@@ -16,10 +16,15 @@ checks them against the C engine:
 
 `install()` registers the colliders in MJX's collision table, scoped to models that carry
 the numeric `MARKER` (`mark(spec)`; the ant's builder does): every other model keeps MJX's
-own routines, whatever was imported before it was traced.
+own routines, whatever was imported before it was traced. It also routes MJX's line-search
+loop through `_line_search_loop`, which is MJX's own loop except inside
+`unrolled_line_search()` (see there).
 """
 
 from __future__ import annotations
+
+import contextlib
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -415,8 +420,57 @@ def _scoped(ours, theirs):
     return collide
 
 
+# --- the line search's loop --------------------------------------------------------------
+
+_TRACING = threading.local()
+
+
+@contextlib.contextmanager
+def unrolled_line_search(on: bool = True):
+    """Trace MJX's constraint solves inside this block with their line search unrolled.
+
+    MJX's Newton line search is a scan of `opt.ls_iterations` steps, each a `lax.cond`
+    that stops stepping once the search has converged (under vmap: a select). As a loop,
+    each step is about a dozen small kernels on a GPU that XLA cannot fuse across steps;
+    unrolled, the same steps are straight-line code, and XLA fuses neighbouring steps'
+    elementwise work (the point maze's evaluation: 1,100 instead of 2,440 kernels per
+    Newton iteration and env step at 8 line-search steps, `bench/gpu_hlo.py --program
+    eval`). The arithmetic and its order are the same, so the results are too
+    (tests/test_env.py). On a CPU the unrolled program runs 2x slower and compiles
+    longer, so `EnvConfig.unroll_line_search` leaves it off until a GPU has timed it.
+    Thread-local: a trace in another thread is not affected."""
+    before = getattr(_TRACING, 'unroll', False)
+    _TRACING.unroll = on
+    try:
+        yield
+    finally:
+        _TRACING.unroll = before
+
+
+def _line_search_loop(cond_fun, body_fun, init_val, max_iter):
+    """MJX's `solver._while_loop_scan` (at most `max_iter` steps of `body_fun` while
+    `cond_fun` holds), as MJX runs it, or unrolled inside `unrolled_line_search()`."""
+    if not getattr(_TRACING, 'unroll', False):
+        return _MJX_LINE_SEARCH_LOOP(cond_fun, body_fun, init_val, max_iter)
+
+    def step(val):
+        val = body_fun(val)
+        return val, cond_fun(val)
+
+    val, go = init_val, cond_fun(init_val)
+    for _ in range(max_iter):
+        val, go = jax.lax.cond(go, step, lambda v: (v, jnp.zeros_like(go)), val)
+    return val
+
+
+_MJX_LINE_SEARCH_LOOP = getattr(mjx_solver._while_loop_scan, 'theirs', mjx_solver._while_loop_scan)
+_line_search_loop.theirs = _MJX_LINE_SEARCH_LOOP
+
+
 def install():
-    """Register the C-engine colliders for marked models in MJX's collision table (idempotent)."""
+    """Register the C-engine colliders for marked models in MJX's collision table, and
+    MJX's line-search loop as `_line_search_loop` (idempotent)."""
+    mjx_solver._while_loop_scan = _line_search_loop
     table = collision_driver._COLLISION_FUNC
     for types, ours in (((GeomType.PLANE, GeomType.CAPSULE), _plane_capsule),
                         ((GeomType.SPHERE, GeomType.BOX), _sphere_box),

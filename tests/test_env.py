@@ -168,6 +168,34 @@ def test_mjx_parity_with_ogbench_env(name, loop):
     assert worst < 2e-4, worst  # measured 3.7e-5 (medium), 5.0e-5 (giant); the issue asks < 1e-3
 
 
+def test_unrolled_line_search_gives_the_same_trajectories():
+    """EnvConfig.unroll_line_search traces MJX's line search unrolled: the same arithmetic,
+    so the same trajectories (walls hit), and the same program again once the block ends."""
+    envs = [MazeEnv(EnvConfig(maze='tiny', unroll_line_search=u)) for u in (False, True)]
+    rng = np.random.default_rng(1)
+    starts = envs[0].maze.ij_to_xy(envs[0].maze.free_ij[rng.integers(envs[0].maze.num_free, size=4)])
+    acts = np.clip(rng.normal(0, 1, (4, 30, 2)) + rng.normal(0, 1, (4, 1, 2)), -1, 1).astype(np.float32)
+
+    def rollout(env):
+        def one(xy, a):
+            d = env.set_xy(env._init_data(jax.random.PRNGKey(0)), xy)
+            def body(d, u):
+                d = env.physics(d, u)
+                return d, d.qpos
+            return jax.lax.scan(body, d, a)[1]
+        return jax.jit(jax.vmap(one))(jnp.asarray(starts, jnp.float32), jnp.asarray(acts))
+
+    rolled, unrolled = (np.asarray(rollout(e)) for e in envs)
+    moved = np.abs(np.diff(rolled, axis=1)).max(-1)
+    assert (moved < 0.2 * np.abs(acts[:, 1:]).max(-1) - 1e-3).any(), 'the test trajectories must hit walls'
+    np.testing.assert_allclose(unrolled, rolled, atol=1e-6, rtol=0)
+    # the patched loop is MJX's own outside the block
+    lowered = [jax.jit(lambda d, e=e: e.physics(d, jnp.ones(2))).lower(e._init_data(jax.random.PRNGKey(0))).as_text()
+               for e in envs]
+    assert lowered[0].count('while') > lowered[1].count('while')
+    assert not physics._TRACING.__dict__.get('unroll', False)
+
+
 def test_solver_loop_is_checked():
     with pytest.raises(ValueError, match="solver_loop='scan' needs integrator='rk4'"):
         MazeEnv(EnvConfig(maze='tiny', integrator='euler', solver_loop='scan'))
