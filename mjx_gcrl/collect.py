@@ -193,7 +193,7 @@ def write_dataset(name: str, out_dir: str = DATASETS_DIR, num_episodes: int | No
                   solver_loop: str = 'while') -> dict:
     """Generate NAME-v0.npz and NAME-v0-val.npz (+ NAME-v0.card.json) in out_dir, with the
     episodes split over the first `devices` devices (0: all); `solver_loop`: EnvConfig's
-    (the card records the loop it resolved to)."""
+    (the card records the loop it resolved to, and the MJX solver budget)."""
     from mjx_gcrl import data  # local: data imports nothing from here, keep import order loose
 
     recipe = recipe or load_recipe(name)
@@ -202,7 +202,8 @@ def write_dataset(name: str, out_dir: str = DATASETS_DIR, num_episodes: int | No
     env = make_env(EnvConfig(body=recipe.body, maze=recipe.maze, solver_loop=solver_loop))
     stem = file_stem(name)
     card = dict(name=stem, recipe=dataclasses.asdict(recipe), num_episodes=n, seed=seed, val_seed=seed + 1,
-                solver_loop=env.solver_loop, files={})
+                solver_loop=env.solver_loop, files={},
+                solver=dict(iterations=int(env.mj_model.opt.iterations), ls_iterations=int(env.mj_model.opt.ls_iterations)))
     t0 = time.perf_counter()
     n_val = max(1, n // 10)
     train, val = collect(recipe, env, n, seed, val_episodes=n_val, mesh=sharding.make_mesh(devices))

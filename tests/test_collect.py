@@ -21,6 +21,7 @@ def test_files_cards_and_ogbench_loader(tiny_dataset_dir):
     card = json.load(open(stem + '.card.json'))
     assert card['files']['pointmaze-tiny-navigate-v0.npz']['sha256'] == collect.checksum(raw)
     assert card['recipe']['kind'] == 'navigate' and card['recipe']['noise'] == 0.5
+    assert card['solver'] == dict(iterations=4, ls_iterations=3)  # the point's MJX budget (env.MazeEnv)
     ogbench_utils = pytest.importorskip('ogbench.utils')
     ds = ogbench_utils.load_dataset(stem + '.npz', add_info=True)
     assert ds['observations'].shape == (40 * 200, 2) and ds['next_observations'].shape == (40 * 200, 2)

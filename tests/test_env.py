@@ -171,7 +171,8 @@ def test_mjx_parity_with_ogbench_env(name, loop):
 def test_unrolled_line_search_gives_the_same_trajectories():
     """EnvConfig.unroll_line_search traces MJX's line search unrolled: the same arithmetic,
     so the same trajectories (walls hit), and the same program again once the block ends."""
-    envs = [MazeEnv(EnvConfig(maze='tiny', unroll_line_search=u)) for u in (False, True)]
+    # 2 line-search steps keep the unrolled program small to compile; the equality holds at any budget
+    envs = [MazeEnv(EnvConfig(maze='tiny', ls_iterations=2, unroll_line_search=u)) for u in (False, True)]
     rng = np.random.default_rng(1)
     starts = envs[0].maze.ij_to_xy(envs[0].maze.free_ij[rng.integers(envs[0].maze.num_free, size=4)])
     acts = np.clip(rng.normal(0, 1, (4, 30, 2)) + rng.normal(0, 1, (4, 1, 2)), -1, 1).astype(np.float32)

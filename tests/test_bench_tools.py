@@ -1,0 +1,58 @@
+"""The HLO accounting behind bench/gpu_hlo.py and bench/profile_train.py, on hand-written HLO."""
+
+from bench.common import hlo_index
+from bench.gpu_hlo import computations, loop_body_kernels, nbytes, step_cost
+
+MODULE = '''HloModule m
+
+%cond_known (p: (s32[], f32[4])) -> pred[] {
+  %p = (s32[], f32[4]) parameter(0)
+  ROOT %c = pred[] fusion(%p), kind=kLoop, calls=%f0
+}
+
+%body_known (p: (s32[], f32[4])) -> (s32[], f32[4]) {
+  %p = (s32[], f32[4]) parameter(0)
+  ROOT %k = (s32[], f32[4]) fusion(%p), kind=kLoop, calls=%f1
+}
+
+%cond_data (p: (s32[], f32[4])) -> pred[] {
+  %p = (s32[], f32[4]) parameter(0)
+  ROOT %c = pred[] fusion(%p), kind=kLoop, calls=%f2
+}
+
+%body_data (p: (s32[], f32[4])) -> (s32[], f32[4]) {
+  %p = (s32[], f32[4]) parameter(0)
+  %a = f32[4]{0} fusion(%p), kind=kLoop, calls=%f3
+  %w = (s32[], f32[4]) while(%p), condition=%cond_known, body=%body_known, backend_config={"known_trip_count":{"n":"3"}}
+  ROOT %b = (s32[], f32[4]) custom-call(%w, %a), custom_call_target="gemm"
+}
+
+ENTRY %main (x: (s32[], f32[4])) -> (s32[], f32[4]) {
+  %x = (s32[], f32[4]) parameter(0)
+  %input_add_reduce_fusion.8 = f32[4]{0} fusion(%x), kind=kInput, calls=%f4
+  %w2 = (s32[], f32[4]) while(%x), condition=%cond_data, body=%body_data
+  ROOT %out = (s32[], f32[4]) copy(%w2)
+}
+'''
+
+
+def test_nbytes_reads_arrays_and_tuples():
+    assert nbytes('f32[8,512]{1,0}') == 8 * 512 * 4
+    assert nbytes('(bf16[2,3], pred[], s32[5])') == 12 + 1 + 20
+
+
+def test_step_cost_counts_known_trips_and_data_dependent_loops():
+    comps = computations(MODULE)
+    assert {'cond_known', 'body_known', 'cond_data', 'body_data', 'main'} <= set(comps)
+    # the data-dependent loop's body: 2 kernels + its known-trip loop of 3 x (1 body + 1 cond)
+    assert step_cost(MODULE, 'body_data') == (8, 0, 0)
+    # main: 2 kernels of its own; the data-dependent loop adds (8 + 1 cond) per trip and one predicate copy
+    assert step_cost(MODULE, 'main') == (2, 9, 1)
+
+
+def test_loop_body_kernels_and_kernel_names():
+    rows = loop_body_kernels(MODULE)  # the largest loop body: body_data (the fusion and the gemm)
+    assert sorted(r[1] for r in rows) == ['a', 'b']
+    index = hlo_index(MODULE)
+    # a GPU trace names the kernel of fusion instruction `x.8` as `x_8`
+    assert index['input_add_reduce_fusion_8'] is index['input_add_reduce_fusion.8']
