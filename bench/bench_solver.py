@@ -11,7 +11,8 @@ line search traced unrolled, `EnvConfig.unroll_line_search`). For each one:
   `--steps` steps; max and median |dxy| over all of them, and how many steps hit a wall.
 - time: `--worlds` vmapped worlds (an evaluation's 5 tasks x 50 episodes) stepped
   `--steps` times with the same kind of random actions, one compiled scan; run seconds
-  per env step on this device, compile excluded. The default budget's row is the baseline.
+  per env step on this device, compile excluded; the first budget is the baseline (4 / 8,
+  the default before session 11).
 
 Under vmap MJX's line search (a scan of `ls_iterations` conditional steps) computes every
 step for every world, and its outer loop runs until the slowest world stops, so the
