@@ -23,7 +23,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from bench.common import table, timed
+from bench.common import table, timed, trainer_on_env
 from mjx_gcrl import evaluate
 from mjx_gcrl.config import TrainConfig
 from mjx_gcrl.env import make_env
@@ -41,11 +41,8 @@ def variant_fn(name, tr, states, episodes):
     if name == 'trainer-scan':
         return Trainer(dataclasses.replace(tr.cfg, solver_loop='scan')).evaluate, (states, keys)
     if name in ('trainer-ls8', 'trainer-unrolled'):
-        other = Trainer(tr.cfg)
-        other.env = make_env(dataclasses.replace(tr.env.cfg, **(
-            dict(ls_iterations=8) if name == 'trainer-ls8' else dict(unroll_line_search=True))))
-        other._eval = evaluate.make_evaluate(other.env, episodes)  # read when evaluate is first traced
-        return other.evaluate, (states, keys)
+        changes = dict(ls_iterations=8) if name == 'trainer-ls8' else dict(unroll_line_search=True)
+        return trainer_on_env(tr.cfg, **changes).evaluate, (states, keys)
     env = tr.env
     if name == 'unroll':
         env = make_env(dataclasses.replace(tr.env.cfg, unroll_substeps=True))

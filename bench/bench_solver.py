@@ -43,17 +43,7 @@ def make_env(layout, budget):
 
 
 def rollout_fn(env):
-    @jax.jit
-    def rollout(starts, acts):
-        def one(xy, a):
-            d = env.set_xy(env._init_data(jax.random.PRNGKey(0)), xy)
-
-            def body(d, u):
-                d = env.physics(d, u)
-                return d, d.qpos
-            return jax.lax.scan(body, d, a)[1]
-        return jax.vmap(one)(starts, acts)
-    return rollout
+    return jax.jit(jax.vmap(env.physics_rollout))
 
 
 def random_walk(env, n, steps, seed):

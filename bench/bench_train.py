@@ -14,7 +14,7 @@ import time
 import jax
 import numpy as np
 
-from bench.common import table
+from bench.common import table, train_config
 from mjx_gcrl import collect, data
 from mjx_gcrl.config import TrainConfig
 from mjx_gcrl.trainer import Trainer, seed_keys
@@ -92,12 +92,8 @@ def main():
             rows.append([agent, 'host loop (baseline)', 'float32', 1, f'{base:,.0f}', f'{base:,.0f}', '1.0x'])
             print(rows[-1], flush=True)
         for spec in a.configs:
-                dtype, s, *opts = spec.split(':')
-                s = int(s)
-                if set(opts) - {'compute', 'flat', 'dots'}:
-                    raise SystemExit(f'--configs {spec}: options after dtype:seeds are compute, flat and dots')
-                cfg = dataclasses.replace(cfg, seeds=s, dtype=dtype, norm_dtype='compute' if 'compute' in opts else 'float32',
-                                          flat_optimizer='flat' in opts, remat='dots' if 'dots' in opts else 'none')
+                cfg = train_config(cfg, spec)
+                dtype, s = cfg.dtype, cfg.seeds
                 tr = Trainer(cfg)
                 st = tr.init(seed_keys(cfg), tr.geometry(ds))
                 t0 = time.perf_counter()

@@ -135,3 +135,28 @@ def op_scope(op_name):
     def wrapper(p):
         return p in ('vmap()', 'while', 'body', 'closed_call', 'cond') or p.startswith(('jit(', 'branch'))
     return next((p for p in op_name.split('/') if p and not wrapper(p)), '')
+
+
+def train_config(base, spec: str):
+    """base (a TrainConfig) with a --configs spec applied: dtype:seeds[:compute][:flat][:dots]
+    (norm_dtype 'compute', flat_optimizer, remat 'dots')."""
+    import dataclasses
+    dtype, seeds, *opts = spec.split(':')
+    if set(opts) - {'compute', 'flat', 'dots'}:
+        raise SystemExit(f'--configs {spec}: options after dtype:seeds are compute, flat and dots')
+    return dataclasses.replace(base, seeds=int(seeds), dtype=dtype, norm_dtype='compute' if 'compute' in opts else 'float32',
+                               flat_optimizer='flat' in opts, remat='dots' if 'dots' in opts else 'none')
+
+
+def trainer_on_env(cfg, **env_changes):
+    """A Trainer for cfg whose env (and so its evaluation program) has `env_changes`
+    applied to its EnvConfig; set before `evaluate` is first traced."""
+    import dataclasses
+
+    from mjx_gcrl import evaluate
+    from mjx_gcrl.env import make_env
+    from mjx_gcrl.trainer import Trainer
+    tr = Trainer(cfg)
+    tr.env = make_env(dataclasses.replace(tr.env.cfg, **env_changes))
+    tr._eval = evaluate.make_evaluate(tr.env, cfg.eval_episodes)
+    return tr

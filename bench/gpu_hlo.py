@@ -30,7 +30,6 @@ about its launch latency, so the count is the proxy for an env step's time.
 """
 
 import argparse
-import dataclasses
 import os
 import re
 import time
@@ -38,7 +37,7 @@ import time
 import jax
 import numpy as np
 
-from bench.common import hlo_index, op_scope, table
+from bench.common import hlo_index, op_scope, table, train_config, trainer_on_env
 from mjx_gcrl import collect, data, sharding
 from mjx_gcrl.config import TrainConfig
 from mjx_gcrl.trainer import Trainer, seed_keys
@@ -57,15 +56,11 @@ def nbytes(shape: str) -> int:
 
 def loop_body_kernels(text: str):
     """[(bytes, name, op_name)] of the kernels in the largest while-loop body (the scan of updates)."""
-    index = hlo_index(text)
+    index, comps = hlo_index(text), computations(text)
     best = []
     for body in set(re.findall(r'body=%?([\w.\-]+)', text)):
-        start = text.find('\n%' + body + ' ')
-        if start < 0:
-            continue
-        block = text[start:text.find('\n}', start)]
         rows = []
-        for line in block.splitlines()[1:]:
+        for line in comps.get(body, '').splitlines()[1:]:
             name = line.strip().removeprefix('ROOT ').split(' = ')[0].lstrip('%')
             ins = index.get(name)
             if ins and ins['op'] in KERNEL_OPS:
@@ -111,13 +106,9 @@ def step_cost(text: str, name: str, comps: dict | None = None):
 
 def compile_eval(cfg: TrainConfig, mesh, budget):
     """The optimized GPU HLO text of `Trainer.evaluate` for cfg under an MJX solver budget."""
-    from mjx_gcrl import evaluate
-    from mjx_gcrl.env import make_env
     from mjx_gcrl.trainer import eval_keys
-    tr = Trainer(cfg)
     it, ls, unroll = budget
-    tr.env = make_env(dataclasses.replace(tr.env.cfg, solver_iterations=it, ls_iterations=ls, unroll_line_search=unroll))
-    tr._eval = evaluate.make_evaluate(tr.env, cfg.eval_episodes)
+    tr = trainer_on_env(cfg, solver_iterations=it, ls_iterations=ls, unroll_line_search=unroll)
     states = jax.eval_shape(tr.init, seed_keys(cfg), None)
     keys = jax.eval_shape(lambda k: eval_keys(k, 0), seed_keys(cfg))
     tr.mesh = mesh
@@ -173,14 +164,6 @@ def compile_update(cfg: TrainConfig, mesh, dataset):
     return jax.jit(tr._run_chunk, out_shardings=spread).lower(spec(states, spread), spec(dataset, repl)).compile().as_text()
 
 
-def parse_config(base: TrainConfig, spec: str) -> TrainConfig:
-    dtype, s, *opts = spec.split(':')
-    if set(opts) - {'compute', 'flat', 'dots'}:
-        raise SystemExit(f'--configs {spec}: options after dtype:seeds are compute, flat and dots')
-    return dataclasses.replace(base, seeds=int(s), dtype=dtype, norm_dtype='compute' if 'compute' in opts else 'float32',
-                               flat_optimizer='flat' in opts, remat='dots' if 'dots' in opts else 'none')
-
-
 def main():
     p = argparse.ArgumentParser()
     p.add_argument('--env', default='pointmaze-medium-navigate')
@@ -204,7 +187,7 @@ def main():
                        train_steps=100, progress=False)
     rows, base_bytes = [], None
     for spec in a.configs:
-        cfg = parse_config(base, spec)
+        cfg = train_config(base, spec)
         t0 = time.perf_counter()
         kernels = loop_body_kernels(compile_update(cfg, mesh, ds))
         total = sum(k[0] for k in kernels)

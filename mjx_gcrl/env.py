@@ -308,6 +308,15 @@ class MazeEnv:
     def set_xy(self, data, xy):
         return data.replace(qpos=data.qpos.at[:2].set(xy))
 
+    def physics_rollout(self, xy, actions):
+        """qpos after each of `actions` [T, act_dim], stepping the physics alone (no reset
+        noise, goals or teleports) from rest at `xy`: what parity checks against the
+        ogbench env's own `step()` compare. Pure; vmap it over starts."""
+        def body(d, a):
+            d = self.physics(d, a)
+            return d, d.qpos
+        return jax.lax.scan(body, self.set_xy(self._init_data(jax.random.PRNGKey(0)), xy), actions)[1]
+
     def _teleport(self, data, key):
         if not self.maze.has_teleport:
             return data

@@ -144,16 +144,7 @@ def test_mjx_parity_with_ogbench_env(name, loop):
     starts = env.maze.ij_to_xy(env.maze.free_ij[rng.integers(env.maze.num_free, size=n)]) + rng.uniform(-1.5, 1.5, (n, 2))
     acts = np.clip(rng.normal(0, 1, (n, steps, 2)) + rng.normal(0, 1, (n, 1, 2)), -1, 1)
 
-    @jax.jit
-    def rollout(starts, acts):
-        def one(xy, a):
-            d = env.set_xy(env._init_data(jax.random.PRNGKey(0)), xy)
-            def body(d, u):
-                d = env.physics(d, u)
-                return d, d.qpos
-            return jax.lax.scan(body, d, a)[1]
-        return jax.vmap(one)(starts, acts)
-
+    rollout = jax.jit(jax.vmap(env.physics_rollout))
     ours = np.asarray(rollout(jnp.asarray(starts, jnp.float32), jnp.asarray(acts, jnp.float32)))
     worst, hits = 0.0, 0
     for k in range(n):
@@ -178,13 +169,7 @@ def test_unrolled_line_search_gives_the_same_trajectories():
     acts = np.clip(rng.normal(0, 1, (4, 30, 2)) + rng.normal(0, 1, (4, 1, 2)), -1, 1).astype(np.float32)
 
     def rollout(env):
-        def one(xy, a):
-            d = env.set_xy(env._init_data(jax.random.PRNGKey(0)), xy)
-            def body(d, u):
-                d = env.physics(d, u)
-                return d, d.qpos
-            return jax.lax.scan(body, d, a)[1]
-        return jax.jit(jax.vmap(one))(jnp.asarray(starts, jnp.float32), jnp.asarray(acts))
+        return jax.jit(jax.vmap(env.physics_rollout))(jnp.asarray(starts, jnp.float32), jnp.asarray(acts))
 
     rolled, unrolled = (np.asarray(rollout(e)) for e in envs)
     moved = np.abs(np.diff(rolled, axis=1)).max(-1)
