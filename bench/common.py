@@ -138,14 +138,15 @@ def op_scope(op_name):
 
 
 def train_config(base, spec: str):
-    """base (a TrainConfig) with a --configs spec applied: dtype:seeds[:compute][:flat][:dots]
-    (norm_dtype 'compute', flat_optimizer, remat 'dots')."""
+    """base (a TrainConfig) with a --configs spec applied: dtype:seeds[:compute][:flat][:dots][:fold]
+    (norm_dtype 'compute', flat_optimizer, remat 'dots', fold_norm)."""
     import dataclasses
     dtype, seeds, *opts = spec.split(':')
-    if set(opts) - {'compute', 'flat', 'dots'}:
-        raise SystemExit(f'--configs {spec}: options after dtype:seeds are compute, flat and dots')
+    if set(opts) - {'compute', 'flat', 'dots', 'fold'}:
+        raise SystemExit(f'--configs {spec}: options after dtype:seeds are compute, flat, dots and fold')
     return dataclasses.replace(base, seeds=int(seeds), dtype=dtype, norm_dtype='compute' if 'compute' in opts else 'float32',
-                               flat_optimizer='flat' in opts, remat='dots' if 'dots' in opts else 'none')
+                               flat_optimizer='flat' in opts, remat='dots' if 'dots' in opts else 'none',
+                               fold_norm='fold' in opts)
 
 
 def trainer_on_env(cfg, **env_changes):

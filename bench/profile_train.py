@@ -24,7 +24,7 @@ import time
 
 import jax
 
-from bench.common import describe_op, hlo_index, op_scope, table
+from bench.common import describe_op, hlo_index, op_scope, table, train_config
 from mjx_gcrl import collect, data
 from mjx_gcrl.config import TrainConfig
 from mjx_gcrl.trainer import Trainer, seed_keys
@@ -152,6 +152,7 @@ def main():
     p.add_argument('--seeds', type=int, default=8)
     p.add_argument('--dtype', default='bfloat16')
     p.add_argument('--chunk', type=int, default=100)
+    p.add_argument('--options', default='', help="bench_train's --configs options, e.g. 'fold' or 'fold:compute'")
     p.add_argument('--batch-size', type=int, default=1024)
     p.add_argument('--num-episodes', type=int, default=100, help='episodes of the in-memory dataset')
     p.add_argument('--top', type=int, default=25)
@@ -167,6 +168,7 @@ def main():
     ds = data.dataset_from_arrays(collect.collect(collect.load_recipe(a.env), num_episodes=a.num_episodes))
     cfg = TrainConfig(env=a.env, agent=a.agent, seeds=a.seeds, dtype=a.dtype, batch_size=a.batch_size,
                       log_interval=a.chunk, eval_interval=a.chunk, train_steps=a.chunk, progress=False)
+    cfg = train_config(cfg, ':'.join([a.dtype, str(a.seeds)] + ([a.options] if a.options else [])))
     tr = Trainer(cfg)
     st = tr.init(seed_keys(cfg), tr.geometry(ds))
     # Compile once, explicitly, to keep the optimized HLO: the trace names kernels and HLO ops
@@ -194,7 +196,7 @@ def main():
         raise SystemExit(f'no perfetto trace was written under {trace_dir}')
     events, ops, tracks = device_events(paths[-1])
     n = a.chunk
-    title = (f'{a.agent}, {a.seeds} seeds, {a.dtype}, batch {a.batch_size}, {n} scanned updates, '
+    title = (f'{a.agent}, {a.seeds} seeds, {a.dtype}{":" + a.options if a.options else ""}, batch {a.batch_size}, {n} scanned updates, '
              f'on {jax.devices()[0].device_kind}')
     if not events:
         print(f'{title}: {wall / n * 1e3:.3f} ms per update; the trace has no device tracks '

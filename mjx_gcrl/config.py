@@ -67,6 +67,11 @@ class TrainConfig:
     """Dtype of the LayerNorms' elementwise arithmetic: float32 (flax's LayerNorm), or the
     compute dtype (statistics still accumulated in float32; with bfloat16, the normalised
     tensors and their gradients are bfloat16, not float32). Same parameters."""
+    fold_norm: bool = False
+    """Apply each LayerNorm's scale and shift to the weights of the Dense after it instead of
+    to the normalised activations: the same function and parameters (float32 results agree to
+    rounding); the scale's and shift's gradients then come from the weight gradients, not
+    from column sums over the batch in every backward pass."""
     flat_optimizer: bool = False
     """Run Adam over all parameters raveled into one vector (one elementwise pass instead of
     one per parameter leaf); the same updates, a different optimiser-state layout."""
@@ -140,6 +145,7 @@ def presets(cfg: TrainConfig):
     is_hiql = cfg.agent.endswith('hiql')
     discount = cfg.discount or (0.995 if maze == 'giant' or body == 'humanoid' else 0.99)
     over: dict = dict(discount=discount, dtype=cfg.dtype, norm_in_dtype=cfg.norm_dtype == 'compute',
+                      fold_norm=cfg.fold_norm,
                       flat_optimizer=cfg.flat_optimizer, remat=cfg.remat)
     if cfg.hidden_dims is not None:
         over.update(actor_hidden_dims=tuple(cfg.hidden_dims), value_hidden_dims=tuple(cfg.hidden_dims))

@@ -42,10 +42,16 @@ class LayerNorm(nn.Module):
     LayerNorm computes them in float32 and doubles their bytes (the statistics' inputs and
     their gradients stay float32). The same parameters ('scale', 'bias', float32) and, in
     float32, the same function as `flax.linen.LayerNorm`.
+
+    `fold=True` returns (x_hat, (scale, bias)): the normalised input without the affine
+    step, which the next layer applies to its weights instead (`Dense(x_hat, pre=...)`);
+    `norm_dtype` is then the dtype of the normalisation's arithmetic (None: `dtype`).
     """
 
     epsilon: float = 1e-6
     dtype: Dtype = jnp.float32
+    fold: bool = False
+    norm_dtype: Optional[Dtype] = None
 
     @nn.compact
     def __call__(self, x):
@@ -58,30 +64,73 @@ class LayerNorm(nn.Module):
         var = jnp.maximum(jnp.mean(xa * xa, axis=-1, keepdims=True) - mean * mean, 0.0)
         inv = jax.lax.rsqrt(var + self.epsilon)
         dt = self.dtype
+        if self.fold:
+            et = self.norm_dtype or dt
+            return ((x.astype(et) - mean.astype(et)) * inv.astype(et)).astype(dt), (scale, bias)
         x = x.astype(dt)
         return (x - mean.astype(dt)) * (inv.astype(dt) * scale.astype(dt)) + bias.astype(dt)
+
+
+class Dense(nn.Module):
+    """`flax.linen.Dense`'s parameters ('kernel' [in, out], 'bias' [out], float32, the same
+    initialisation and module name) and function, plus an optional affine step on its input
+    folded into the weights: with `pre=(scale, shift)` it returns (x * scale + shift) @ W + b
+    computed as x @ (scale[:, None] * W) + (shift @ W + b).
+
+    A LayerNorm followed by a Dense (`MLP(fold_norm=True)`) thus never multiplies its
+    full-size output by the scale, and the scale's and shift's gradients come from the
+    kernel's [in, out] gradient instead of column sums over the batch (reductions a GPU runs
+    at a fraction of its memory bandwidth, in every pass of a second-order backward).
+    """
+
+    features: int
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, pre=None):
+        kernel = self.param('kernel', default_init(), (x.shape[-1], self.features), jnp.float32)
+        bias = self.param('bias', nn.initializers.zeros, (self.features,), jnp.float32)
+        if pre is not None:
+            scale, shift = pre
+            bias = bias + shift @ kernel
+            kernel = scale[:, None] * kernel
+        dt = self.dtype
+        y = jax.lax.dot_general(x.astype(dt), kernel.astype(dt), (((x.ndim - 1,), (0,)), ((), ())))
+        return y + bias.astype(dt)
 
 
 class MLP(nn.Module):
     """Dense -> GELU -> LayerNorm per hidden layer; `hidden_dims` includes the output size.
 
     `norm_in_dtype`: the LayerNorm's elementwise arithmetic runs in `dtype` (`LayerNorm`
-    above) instead of float32 (`flax.linen.LayerNorm`); the parameters are the same."""
+    above) instead of float32 (`flax.linen.LayerNorm`); the parameters are the same.
+    `fold_norm`: a LayerNorm followed by a Dense leaves its scale and shift to that Dense,
+    which applies them to its weights (`Dense(pre=...)`): the same function and parameters
+    (float32 results agree to rounding), fewer full-size passes in the backward ones."""
 
     hidden_dims: Sequence[int]
     activate_final: bool = False
     layer_norm: bool = False
     dtype: Dtype = jnp.float32
     norm_in_dtype: bool = False
+    fold_norm: bool = False
 
     @nn.compact
     def __call__(self, x):
         x = x.astype(self.dtype)
+        pre = None  # a LayerNorm's (scale, shift), for the next Dense
+        n = len(self.hidden_dims)
         for i, size in enumerate(self.hidden_dims):
-            x = nn.Dense(size, kernel_init=default_init(), dtype=self.dtype, param_dtype=jnp.float32)(x)
-            if i + 1 < len(self.hidden_dims) or self.activate_final:
+            if pre is None:
+                x = nn.Dense(size, kernel_init=default_init(), dtype=self.dtype, param_dtype=jnp.float32)(x)
+            else:
+                x, pre = Dense(size, dtype=self.dtype)(x, pre), None
+            if i + 1 < n or self.activate_final:
                 x = nn.gelu(x)
-                if self.layer_norm and self.norm_in_dtype:
+                if self.layer_norm and self.fold_norm and i + 1 < n:
+                    norm_dtype = self.dtype if self.norm_in_dtype else _out_dtype(self.dtype)
+                    x, pre = LayerNorm(dtype=self.dtype, fold=True, norm_dtype=norm_dtype)(x)
+                elif self.layer_norm and self.norm_in_dtype:
                     x = LayerNorm(dtype=self.dtype)(x)
                 elif self.layer_norm:
                     x = nn.LayerNorm(dtype=self.dtype, param_dtype=jnp.float32)(x)
@@ -105,11 +154,12 @@ class GoalRep(nn.Module):
     layer_norm: bool = True
     dtype: Dtype = jnp.float32
     norm_in_dtype: bool = False
+    fold_norm: bool = False
 
     @nn.compact
     def __call__(self, x):
         x = MLP((*self.hidden_dims, self.rep_dim), activate_final=False, layer_norm=self.layer_norm,
-                dtype=self.dtype, norm_in_dtype=self.norm_in_dtype)(x)
+                dtype=self.dtype, norm_in_dtype=self.norm_in_dtype, fold_norm=self.fold_norm)(x)
         return LengthNormalize()(x)
 
 
@@ -126,16 +176,17 @@ class GCValue(nn.Module):
     layer_norm: bool = True
     dtype: Dtype = jnp.float32
     norm_in_dtype: bool = False
+    fold_norm: bool = False
 
     def setup(self):
         if self.rep_dim is not None:
             self.goal_rep = GoalRep(self.hidden_dims, self.rep_dim, layer_norm=self.layer_norm, dtype=self.dtype,
-                                    norm_in_dtype=self.norm_in_dtype)
+                                    norm_in_dtype=self.norm_in_dtype, fold_norm=self.fold_norm)
         # Each head reads its own copy of the input (in_axes=0): the same values as one shared
         # input, and the input gradient of every head comes out of one reverse pass.
         heads = ensemblize(MLP, self.num_heads, in_axes=0)
         self.heads = heads((*self.hidden_dims, 1), activate_final=False, layer_norm=self.layer_norm,
-                           dtype=self.dtype, norm_in_dtype=self.norm_in_dtype)
+                           dtype=self.dtype, norm_in_dtype=self.norm_in_dtype, fold_norm=self.fold_norm)
 
     def rep(self, observations, goals):
         return self.goal_rep(jnp.concatenate([observations, goals], axis=-1))
@@ -218,11 +269,12 @@ class GCActor(nn.Module):
     final_init_scale: float = 1e-2
     dtype: Dtype = jnp.float32
     norm_in_dtype: bool = False
+    fold_norm: bool = False
 
     @nn.compact
     def __call__(self, x):
         h = MLP(self.hidden_dims, activate_final=True, layer_norm=self.layer_norm, dtype=self.dtype,
-                norm_in_dtype=self.norm_in_dtype)(x)
+                norm_in_dtype=self.norm_in_dtype, fold_norm=self.fold_norm)(x)
         mean = nn.Dense(self.action_dim, kernel_init=default_init(self.final_init_scale), dtype=self.dtype,
                         param_dtype=jnp.float32)(h).astype(_out_dtype(self.dtype))
         return Gaussian(mean=mean, log_std=jnp.zeros_like(mean))

@@ -171,12 +171,13 @@ def test_vmapped_seeds_equal_separate_updates():
 
 @pytest.mark.parametrize('name', ['pi-hiql', 'gcivl'])
 def test_update_options_give_the_same_updates(name):
-    """flat_optimizer (Adam over one raveled vector: a different state layout) and remat='dots'
-    (elementwise work recomputed in the backward pass) change how an update runs, not what
-    it computes: the same parameters after several steps."""
+    """flat_optimizer (Adam over one raveled vector: a different state layout), remat='dots'
+    (elementwise work recomputed in the backward pass) and fold_norm (each LayerNorm's affine
+    step applied to the next Dense's weights) change how an update runs, not what it
+    computes: the same parameters after several steps."""
     key, batches = jax.random.PRNGKey(6), [make_batch(k) for k in jax.random.split(jax.random.PRNGKey(7), 3)]
     out = {}
-    for opts in ({}, {'flat_optimizer': True}, {'remat': 'dots'}):
+    for opts in ({}, {'flat_optimizer': True}, {'remat': 'dots'}, {'fold_norm': True}):
         cfg = agent_config(name, **opts, **TINY)
         agent = jax.jit(lambda k: make_agent(name, k, OBS, ACT, cfg))(key)
         if not opts:

@@ -47,6 +47,9 @@ class GCIVLConfig:
     norm_in_dtype: bool = False
     """Run the LayerNorms' elementwise arithmetic in `dtype` (statistics still accumulated in
     float32); off: float32, as flax's LayerNorm. Same parameters either way."""
+    fold_norm: bool = False
+    """Leave each LayerNorm's scale and shift to the Dense after it, which applies them to its
+    weights (`networks.MLP`): the same function and parameters, fewer full-size passes."""
     flat_optimizer: bool = False
     """Run Adam over all parameters raveled into one vector (`optimizer`); same updates."""
     remat: str = 'none'
@@ -62,7 +65,7 @@ class GCIVLNetworks(NamedTuple):
 
 
 def build_networks(cfg: GCIVLConfig, act_dim: int) -> GCIVLNetworks:
-    kw = dict(dtype=jnp.dtype(cfg.dtype), norm_in_dtype=cfg.norm_in_dtype)
+    kw = dict(dtype=jnp.dtype(cfg.dtype), norm_in_dtype=cfg.norm_in_dtype, fold_norm=cfg.fold_norm)
     return GCIVLNetworks(
         value=GCValue(tuple(cfg.value_hidden_dims), rep_dim=None, layer_norm=cfg.layer_norm, **kw),
         actor=GCActor(tuple(cfg.actor_hidden_dims), act_dim, layer_norm=cfg.actor_layer_norm, **kw))

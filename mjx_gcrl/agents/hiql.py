@@ -175,6 +175,9 @@ class HIQLConfig:
     norm_in_dtype: bool = False
     """Run the LayerNorms' elementwise arithmetic in `dtype` (statistics still accumulated in
     float32); off: float32, as flax's LayerNorm. Same parameters either way."""
+    fold_norm: bool = False
+    """Leave each LayerNorm's scale and shift to the Dense after it, which applies them to its
+    weights (`networks.MLP`): the same function and parameters, fewer full-size passes."""
     flat_optimizer: bool = False
     """Run Adam over all parameters raveled into one vector (`optimizer`); same updates."""
     remat: str = 'none'
@@ -191,7 +194,7 @@ class HIQLNetworks(NamedTuple):
 
 
 def build_networks(cfg: HIQLConfig, act_dim: int) -> HIQLNetworks:
-    kw = dict(dtype=jnp.dtype(cfg.dtype), norm_in_dtype=cfg.norm_in_dtype)
+    kw = dict(dtype=jnp.dtype(cfg.dtype), norm_in_dtype=cfg.norm_in_dtype, fold_norm=cfg.fold_norm)
     return HIQLNetworks(
         value=GCValue(tuple(cfg.value_hidden_dims), rep_dim=cfg.rep_dim, layer_norm=cfg.layer_norm, **kw),
         low_actor=GCActor(tuple(cfg.actor_hidden_dims), act_dim, layer_norm=cfg.actor_layer_norm, **kw),
