@@ -133,20 +133,20 @@ def op_scope(op_name):
     'transpose(jvp(GCActor))' (the actor's backward pass) or 'jvp(GCValue.rep)': the first
     component after the jit / vmap / scan-loop wrappers. '' when the op has no metadata."""
     def wrapper(p):
-        return p in ('vmap()', 'while', 'body', 'closed_call', 'cond') or p.startswith(('jit(', 'branch'))
+        return p in ('vmap()', 'while', 'body', 'closed_call', 'eval_jaxpr', 'cond') or p.startswith(('jit(', 'branch'))
     return next((p for p in op_name.split('/') if p and not wrapper(p)), '')
 
 
 def train_config(base, spec: str):
-    """base (a TrainConfig) with a --configs spec applied: dtype:seeds[:compute][:flat][:dots][:fold]
-    (norm_dtype 'compute', flat_optimizer, remat 'dots', fold_norm)."""
+    """base (a TrainConfig) with a --configs spec applied: dtype:seeds[:compute][:flat][:dots][:fold|:foldout]
+    (norm_dtype 'compute', flat_optimizer, remat 'dots', fold_norm 'weights' or 'output')."""
     import dataclasses
     dtype, seeds, *opts = spec.split(':')
-    if set(opts) - {'compute', 'flat', 'dots', 'fold'}:
-        raise SystemExit(f'--configs {spec}: options after dtype:seeds are compute, flat, dots and fold')
+    if set(opts) - {'compute', 'flat', 'dots', 'fold', 'foldout'}:
+        raise SystemExit(f'--configs {spec}: options after dtype:seeds are compute, flat, dots, fold and foldout')
     return dataclasses.replace(base, seeds=int(seeds), dtype=dtype, norm_dtype='compute' if 'compute' in opts else 'float32',
                                flat_optimizer='flat' in opts, remat='dots' if 'dots' in opts else 'none',
-                               fold_norm='fold' in opts)
+                               fold_norm='output' if 'foldout' in opts else 'weights' if 'fold' in opts else 'none')
 
 
 def trainer_on_env(cfg, **env_changes):

@@ -55,8 +55,8 @@ fi
 if [ "${1:-}" = train ]; then
   timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
   run 300 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 300 \
-      --configs ${TRAIN_CONFIGS:-bfloat16:8 bfloat16:8:fold bfloat16:8:fold:compute} --dataset-dir /tmp/ds
-  run 120 bench/profile_train.py --agent pi-hiql --seeds 8 --dtype bfloat16 --chunk 100 --options "${PROFILE_OPTIONS:-fold}"
+      --configs ${TRAIN_CONFIGS:-bfloat16:8 bfloat16:8:fold bfloat16:8:foldout} --dataset-dir /tmp/ds
+  run 120 bench/profile_train.py --agent pi-hiql --seeds 8 --dtype bfloat16 --chunk 100 --options "${PROFILE_OPTIONS:-foldout}"
   rm -f "$OUT"/*.json
   exit
 fi

@@ -43,14 +43,16 @@ class LayerNorm(nn.Module):
     their gradients stay float32). The same parameters ('scale', 'bias', float32) and, in
     float32, the same function as `flax.linen.LayerNorm`.
 
-    `fold=True` returns (x_hat, (scale, bias)): the normalised input without the affine
+    `fold='weights'` returns (x_hat, (scale, bias)): the normalised input without the affine
     step, which the next layer applies to its weights instead (`Dense(x_hat, pre=...)`);
     `norm_dtype` is then the dtype of the normalisation's arithmetic (None: `dtype`).
+    `fold='output'` returns (x, (scale, bias, mean, inv)): the input itself, with the
+    normalisation also left to the next layer, which applies it to its matmul's output.
     """
 
     epsilon: float = 1e-6
     dtype: Dtype = jnp.float32
-    fold: bool = False
+    fold: str = 'none'
     norm_dtype: Optional[Dtype] = None
 
     @nn.compact
@@ -64,23 +66,32 @@ class LayerNorm(nn.Module):
         var = jnp.maximum(jnp.mean(xa * xa, axis=-1, keepdims=True) - mean * mean, 0.0)
         inv = jax.lax.rsqrt(var + self.epsilon)
         dt = self.dtype
-        if self.fold:
+        if self.fold == 'output':
+            return x.astype(dt), (scale, bias, mean, inv)
+        if self.fold == 'weights':
             et = self.norm_dtype or dt
             return ((x.astype(et) - mean.astype(et)) * inv.astype(et)).astype(dt), (scale, bias)
+        if self.fold != 'none':
+            raise ValueError(f"LayerNorm.fold must be 'none', 'weights' or 'output', got {self.fold!r}")
         x = x.astype(dt)
         return (x - mean.astype(dt)) * (inv.astype(dt) * scale.astype(dt)) + bias.astype(dt)
 
 
 class Dense(nn.Module):
     """`flax.linen.Dense`'s parameters ('kernel' [in, out], 'bias' [out], float32, the same
-    initialisation and module name) and function, plus an optional affine step on its input
-    folded into the weights: with `pre=(scale, shift)` it returns (x * scale + shift) @ W + b
-    computed as x @ (scale[:, None] * W) + (shift @ W + b).
+    initialisation and module name) and function, plus an optional LayerNorm step on its
+    input folded into the layer (`MLP(fold_norm=...)`):
 
-    A LayerNorm followed by a Dense (`MLP(fold_norm=True)`) thus never multiplies its
-    full-size output by the scale, and the scale's and shift's gradients come from the
-    kernel's [in, out] gradient instead of column sums over the batch (reductions a GPU runs
-    at a fraction of its memory bandwidth, in every pass of a second-order backward).
+    - `pre=(scale, shift)`: returns (x * scale + shift) @ W + b, computed as
+      x @ (scale[:, None] * W) + (shift @ W + b). The LayerNorm never multiplies its
+      full-size output by the scale, and the scale's and shift's gradients come from the
+      kernel's [in, out] gradient instead of column sums over the batch (reductions a GPU
+      runs at a fraction of its memory bandwidth, in every pass of a second-order backward).
+    - `pre=(scale, shift, mean, inv)` (x not yet normalised; mean and inv per row): returns
+      ((x - mean) * inv * scale + shift) @ W + b, computed as
+      inv * (x @ W' - mean * 1^T W') + (shift @ W + b) with W' = scale[:, None] * W, in
+      float32 after the matmul: the normalised tensor is never written, and the
+      normalisation runs in the elementwise pass that reads the matmul's output anyway.
     """
 
     features: int
@@ -90,12 +101,17 @@ class Dense(nn.Module):
     def __call__(self, x, pre=None):
         kernel = self.param('kernel', default_init(), (x.shape[-1], self.features), jnp.float32)
         bias = self.param('bias', nn.initializers.zeros, (self.features,), jnp.float32)
+        stats = None
         if pre is not None:
-            scale, shift = pre
+            scale, shift, *stats = pre
             bias = bias + shift @ kernel
             kernel = scale[:, None] * kernel
         dt = self.dtype
         y = jax.lax.dot_general(x.astype(dt), kernel.astype(dt), (((x.ndim - 1,), (0,)), ((), ())))
+        if stats:
+            mean, inv = stats
+            acc = jnp.promote_types(dt, jnp.float32)
+            return ((y.astype(acc) - mean * jnp.sum(kernel, axis=0)) * inv + bias).astype(dt)
         return y + bias.astype(dt)
 
 
@@ -104,16 +120,18 @@ class MLP(nn.Module):
 
     `norm_in_dtype`: the LayerNorm's elementwise arithmetic runs in `dtype` (`LayerNorm`
     above) instead of float32 (`flax.linen.LayerNorm`); the parameters are the same.
-    `fold_norm`: a LayerNorm followed by a Dense leaves its scale and shift to that Dense,
-    which applies them to its weights (`Dense(pre=...)`): the same function and parameters
-    (float32 results agree to rounding), fewer full-size passes in the backward ones."""
+    `fold_norm`: a LayerNorm followed by a Dense leaves part of its work to that Dense
+    (`Dense(pre=...)`): 'weights', its scale and shift, applied to the weights; 'output',
+    its normalisation as well, applied to the matmul's output; 'none': flax's order. The
+    same function and parameters either way (float32 results agree to rounding), with fewer
+    full-size passes over the activations."""
 
     hidden_dims: Sequence[int]
     activate_final: bool = False
     layer_norm: bool = False
     dtype: Dtype = jnp.float32
     norm_in_dtype: bool = False
-    fold_norm: bool = False
+    fold_norm: str = 'none'
 
     @nn.compact
     def __call__(self, x):
@@ -127,9 +145,9 @@ class MLP(nn.Module):
                 x, pre = Dense(size, dtype=self.dtype)(x, pre), None
             if i + 1 < n or self.activate_final:
                 x = nn.gelu(x)
-                if self.layer_norm and self.fold_norm and i + 1 < n:
+                if self.layer_norm and self.fold_norm != 'none' and i + 1 < n:
                     norm_dtype = self.dtype if self.norm_in_dtype else _out_dtype(self.dtype)
-                    x, pre = LayerNorm(dtype=self.dtype, fold=True, norm_dtype=norm_dtype)(x)
+                    x, pre = LayerNorm(dtype=self.dtype, fold=self.fold_norm, norm_dtype=norm_dtype)(x)
                 elif self.layer_norm and self.norm_in_dtype:
                     x = LayerNorm(dtype=self.dtype)(x)
                 elif self.layer_norm:
@@ -154,7 +172,7 @@ class GoalRep(nn.Module):
     layer_norm: bool = True
     dtype: Dtype = jnp.float32
     norm_in_dtype: bool = False
-    fold_norm: bool = False
+    fold_norm: str = 'none'
 
     @nn.compact
     def __call__(self, x):
@@ -176,7 +194,7 @@ class GCValue(nn.Module):
     layer_norm: bool = True
     dtype: Dtype = jnp.float32
     norm_in_dtype: bool = False
-    fold_norm: bool = False
+    fold_norm: str = 'none'
 
     def setup(self):
         if self.rep_dim is not None:
@@ -269,7 +287,7 @@ class GCActor(nn.Module):
     final_init_scale: float = 1e-2
     dtype: Dtype = jnp.float32
     norm_in_dtype: bool = False
-    fold_norm: bool = False
+    fold_norm: str = 'none'
 
     @nn.compact
     def __call__(self, x):

@@ -172,12 +172,14 @@ def test_vmapped_seeds_equal_separate_updates():
 @pytest.mark.parametrize('name', ['pi-hiql', 'gcivl'])
 def test_update_options_give_the_same_updates(name):
     """flat_optimizer (Adam over one raveled vector: a different state layout), remat='dots'
-    (elementwise work recomputed in the backward pass) and fold_norm (each LayerNorm's affine
-    step applied to the next Dense's weights) change how an update runs, not what it
-    computes: the same parameters after several steps."""
+    (elementwise work recomputed in the backward pass) and fold_norm (part of each
+    LayerNorm's work left to the next Dense: its affine step on the weights, or also its
+    normalisation on the matmul's output) change how an update runs, not what it computes:
+    the same parameters after several steps."""
     key, batches = jax.random.PRNGKey(6), [make_batch(k) for k in jax.random.split(jax.random.PRNGKey(7), 3)]
     out = {}
-    for opts in ({}, {'flat_optimizer': True}, {'remat': 'dots'}, {'fold_norm': True}):
+    for opts in ({}, {'flat_optimizer': True}, {'remat': 'dots'}, {'fold_norm': 'weights'},
+                 {'fold_norm': 'output'}):
         cfg = agent_config(name, **opts, **TINY)
         agent = jax.jit(lambda k: make_agent(name, k, OBS, ACT, cfg))(key)
         if not opts:
@@ -197,6 +199,8 @@ def test_update_options_give_the_same_updates(name):
             np.testing.assert_allclose(info[k], base_info[k], rtol=1e-5, atol=1e-6, err_msg=f'{opts} {k}')
     with pytest.raises(ValueError, match="unknown remat 'all'.*'dots'"):  # refused when the config is made
         agent_config(name, remat='all')
+    with pytest.raises(ValueError, match="unknown fold_norm 'scale'.*'weights', 'output'"):
+        agent_config(name, fold_norm='scale')
 
 
 def test_gcivl_update_under_jit():

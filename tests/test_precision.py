@@ -69,10 +69,12 @@ def test_layer_norm_in_compute_dtype():
 
 
 def test_folded_layer_norm_is_the_same_network():
-    """MLP(fold_norm=True): each LayerNorm's scale and shift applied to the next Dense's
-    weights. The same parameter tree and initial values as the unfolded network; in float32
-    the same values, input gradients and second-order parameter gradients (the Eikonal
-    term's) to rounding; in bfloat16 no further from float32 than the unfolded network."""
+    """MLP(fold_norm=...): each LayerNorm's scale and shift applied to the next Dense's
+    weights ('weights'), and its normalisation to that Dense's matmul output as well
+    ('output'). The same parameter tree and initial values as the unfolded network; in
+    float32 the same values, input gradients and second-order parameter gradients (the
+    Eikonal term's) to rounding; in bfloat16 no further from float32 than the unfolded
+    network."""
     from mjx_gcrl.networks import GCValue, value_and_state_gradients
     s, g = (jax.random.normal(k, (64, 2)) for k in jax.random.split(jax.random.PRNGKey(0)))
 
@@ -82,24 +84,26 @@ def test_folded_layer_norm_is_the_same_network():
         eik = lambda q: jnp.sum((jnp.linalg.norm(value_and_state_gradients(net, q, s, g)[1], axis=-1) - 1) ** 2)
         return p, value_and_state_gradients(net, p, s, g), jax.grad(eik)(p)
 
-    p0, _, _ = run(jnp.float32, False)
-    p1, _, _ = run(jnp.float32, True)
-    assert jax.tree.structure(p0) == jax.tree.structure(p1)
-    jax.tree.map(np.testing.assert_array_equal, p0, p1)
+    p0, _, _ = run(jnp.float32, 'none')
+    for fold in ('weights', 'output'):
+        p1, _, _ = run(jnp.float32, fold)
+        assert jax.tree.structure(p0) == jax.tree.structure(p1)
+        jax.tree.map(np.testing.assert_array_equal, p0, p1)
     # away from the initial scale 1 / shift 0, so that folding them into the weights matters
     leaves, tree = jax.tree.flatten(p0)
     keys = jax.random.split(jax.random.PRNGKey(3), len(leaves))
     p = jax.tree.unflatten(tree, [x + 0.2 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)])
-    _, (v, dv), gp = run(jnp.float32, False, p)
-    _, (vf, dvf), gpf = run(jnp.float32, True, p)
-    np.testing.assert_allclose(vf, v, rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(dvf, dv, rtol=1e-4, atol=1e-5)
+    _, (v, dv), gp = run(jnp.float32, 'none', p)
     scale = max(float(jnp.abs(x).max()) for x in jax.tree.leaves(gp))
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-4 * scale), gpf, gp)
     assert np.abs(gp['goal_rep']['MLP_0']['LayerNorm_1']['scale']).max() > 0  # the folded scale trains
-    for fold in (False, True):
+    for fold in ('weights', 'output'):
+        _, (vf, dvf), gpf = run(jnp.float32, fold, p)
+        np.testing.assert_allclose(vf, v, rtol=1e-5, atol=1e-5, err_msg=fold)
+        np.testing.assert_allclose(dvf, dv, rtol=1e-4, atol=1e-5, err_msg=fold)
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-4 * scale, err_msg=fold), gpf, gp)
+    for fold in ('none', 'weights', 'output'):
         _, (vb, dvb), _ = run(jnp.bfloat16, fold, p)
         err = float(jnp.abs(vb - v).mean()), float(jnp.abs(dvb - dv).mean())
-        if not fold:
+        if fold == 'none':
             ref = err
         assert err[0] < 2 * ref[0] + 1e-3 and err[1] < 2 * ref[1] + 1e-3, (fold, err, ref)

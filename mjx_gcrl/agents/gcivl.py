@@ -47,16 +47,17 @@ class GCIVLConfig:
     norm_in_dtype: bool = False
     """Run the LayerNorms' elementwise arithmetic in `dtype` (statistics still accumulated in
     float32); off: float32, as flax's LayerNorm. Same parameters either way."""
-    fold_norm: bool = False
-    """Leave each LayerNorm's scale and shift to the Dense after it, which applies them to its
-    weights (`networks.MLP`): the same function and parameters, fewer full-size passes."""
+    fold_norm: str = 'none'
+    """Leave part of each LayerNorm's work to the Dense after it (`networks.MLP`): 'weights',
+    its scale and shift, applied to the weights; 'output', its normalisation as well, applied
+    to the matmul's output; 'none'. The same function and parameters, fewer full-size passes."""
     flat_optimizer: bool = False
     """Run Adam over all parameters raveled into one vector (`optimizer`); same updates."""
     remat: str = 'none'
     """Rematerialisation of the loss's backward pass: 'none' or 'dots' (`loss_grad`)."""
 
     def __post_init__(self):
-        check_remat(self.remat)
+        check_remat(self.remat, self.fold_norm)
 
 
 class GCIVLNetworks(NamedTuple):

@@ -85,10 +85,16 @@ def trainable(params):
 REMAT_POLICIES = {'none': None, 'dots': jax.checkpoint_policies.dots_saveable}
 
 
-def check_remat(remat: str):
-    """Agent configs call this on construction: an unknown name is refused before anything compiles."""
+FOLD_NORMS = ('none', 'weights', 'output')
+
+
+def check_remat(remat: str, fold_norm: str = 'none'):
+    """Agent configs call this on construction: an unknown remat policy or LayerNorm fold is
+    refused before anything compiles."""
     if remat not in REMAT_POLICIES:
         raise ValueError(f'unknown remat {remat!r}; available: {", ".join(map(repr, REMAT_POLICIES))}')
+    if fold_norm not in FOLD_NORMS:
+        raise ValueError(f'unknown fold_norm {fold_norm!r}; available: {", ".join(map(repr, FOLD_NORMS))}')
 
 
 def loss_grad(cfg, loss_fn, params):
@@ -175,16 +181,17 @@ class HIQLConfig:
     norm_in_dtype: bool = False
     """Run the LayerNorms' elementwise arithmetic in `dtype` (statistics still accumulated in
     float32); off: float32, as flax's LayerNorm. Same parameters either way."""
-    fold_norm: bool = False
-    """Leave each LayerNorm's scale and shift to the Dense after it, which applies them to its
-    weights (`networks.MLP`): the same function and parameters, fewer full-size passes."""
+    fold_norm: str = 'none'
+    """Leave part of each LayerNorm's work to the Dense after it (`networks.MLP`): 'weights',
+    its scale and shift, applied to the weights; 'output', its normalisation as well, applied
+    to the matmul's output; 'none'. The same function and parameters, fewer full-size passes."""
     flat_optimizer: bool = False
     """Run Adam over all parameters raveled into one vector (`optimizer`); same updates."""
     remat: str = 'none'
     """Rematerialisation of the loss's backward pass: 'none' or 'dots' (`loss_grad`)."""
 
     def __post_init__(self):
-        check_remat(self.remat)
+        check_remat(self.remat, self.fold_norm)
 
 
 class HIQLNetworks(NamedTuple):
