@@ -58,9 +58,9 @@ def main():
     p.add_argument('--dataset-dir', default='datasets')
     p.add_argument('--num-episodes', type=int, default=200)
     p.add_argument('--configs', nargs='+', default=['float32:1', 'float32:8', 'bfloat16:8'],
-                   help='dtype:seeds[:compute][:flat][:dots][:fold|:foldout], e.g. bfloat16:8:compute '
+                   help='dtype:seeds[:compute][:flat][:dots][:unfold|:fold|:foldout], e.g. bfloat16:8:compute '
                         '(TrainConfig.norm_dtype compute; flat: TrainConfig.flat_optimizer; dots: TrainConfig.remat; '
-                        'fold / foldout: TrainConfig.fold_norm weights / output)')
+                        'unfold / fold / foldout: TrainConfig.fold_norm none / weights (default) / output)')
     p.add_argument('--label', default='', help='what differs in this run (e.g. its XLA_FLAGS), for the table')
     p.add_argument('--out-name', default='bench_train.md')
     a = p.parse_args()
@@ -108,7 +108,7 @@ def main():
                 rows.append([agent, f'scan x{a.chunk} (compile {comp:.0f} s)',
                              dtype + (f' (LayerNorm in {dtype})' if cfg.norm_dtype == 'compute' else '')
                              + (' (flat Adam)' if cfg.flat_optimizer else '')
-                             + (f' (LayerNorm folded: {cfg.fold_norm})' if cfg.fold_norm != 'none' else '')
+                             + f' (LayerNorm fold: {cfg.fold_norm})'
                              + (f' (remat {cfg.remat})' if cfg.remat != 'none' else ''), s, f'{ups:,.0f}',
                              f'{ups * s:,.0f}', f'{ups * s / base:.1f}x' if base else '-'])
                 print(rows[-1], flush=True)

@@ -138,15 +138,19 @@ def op_scope(op_name):
 
 
 def train_config(base, spec: str):
-    """base (a TrainConfig) with a --configs spec applied: dtype:seeds[:compute][:flat][:dots][:fold|:foldout]
-    (norm_dtype 'compute', flat_optimizer, remat 'dots', fold_norm 'weights' or 'output')."""
+    """base (a TrainConfig) with a --configs spec applied: dtype:seeds[:compute][:flat][:dots][:unfold|:fold|:foldout]
+    (norm_dtype 'compute', flat_optimizer, remat 'dots', fold_norm 'none', 'weights' (the
+    default) or 'output')."""
     import dataclasses
     dtype, seeds, *opts = spec.split(':')
-    if set(opts) - {'compute', 'flat', 'dots', 'fold', 'foldout'}:
-        raise SystemExit(f'--configs {spec}: options after dtype:seeds are compute, flat, dots, fold and foldout')
+    folds = {'unfold': 'none', 'fold': 'weights', 'foldout': 'output'}
+    if set(opts) - {'compute', 'flat', 'dots', *folds} or len(set(opts) & set(folds)) > 1:
+        raise SystemExit(f'--configs {spec}: options after dtype:seeds are compute, flat, dots and one of '
+                         'unfold, fold, foldout')
     return dataclasses.replace(base, seeds=int(seeds), dtype=dtype, norm_dtype='compute' if 'compute' in opts else 'float32',
                                flat_optimizer='flat' in opts, remat='dots' if 'dots' in opts else 'none',
-                               fold_norm='output' if 'foldout' in opts else 'weights' if 'fold' in opts else 'none')
+                               fold_norm=next((folds[o] for o in opts if o in folds),
+                                              type(base).__dataclass_fields__['fold_norm'].default))
 
 
 def trainer_on_env(cfg, **env_changes):

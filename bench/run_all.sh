@@ -8,7 +8,7 @@
 #   bash bench/run_all.sh loops      # MJX's solver while loop against EnvConfig.solver_loop='scan': eval, collect, ant (~9 min)
 #   bash bench/run_all.sh quick      # bars 3, 1 and 2, each beside its baseline (~6 min)
 #   bash bench/run_all.sh diag       # bar 3 under both solver loops; the training kernels mapped to the HLO; training under XLA flags (~8 min)
-#   bash bench/run_all.sh train      # bar 2: TRAIN_CONFIGS beside the host loop, then a kernel profile of PROFILE_OPTIONS (~5 min)
+#   bash bench/run_all.sh train      # bar 2: TRAIN_CONFIGS beside the host loop, then a kernel profile of PROFILE_OPTIONS (~4 min)
 #   bash bench/run_all.sh ant-train  # HIQL beside Pi-HIQL on antmaze-large-navigate (ENV=... for another), 4 seeds
 set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
@@ -47,7 +47,7 @@ if [ "${1:-}" = quick ]; then
   run 260 bench/bench_eval.py --seeds 1 --variants trainer trainer-ls8 trainer-unrolled
   run 150 bench/bench_collect.py --walls local --repeats 1 --ogbench-steps 5000 --solvers default 4:8 4:3:unrolled
   timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
-  run 150 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 200 --configs bfloat16:8 bfloat16:8:compute \
+  run 150 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 200 --configs bfloat16:8:unfold bfloat16:8 \
       --dataset-dir /tmp/ds --label 'default XLA flags'
   rm -f "$OUT"/*.json
   exit
@@ -55,7 +55,7 @@ fi
 if [ "${1:-}" = train ]; then
   timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
   run 300 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 300 \
-      --configs ${TRAIN_CONFIGS:-bfloat16:8 bfloat16:8:fold bfloat16:8:foldout} --dataset-dir /tmp/ds
+      --configs ${TRAIN_CONFIGS:-bfloat16:8:unfold bfloat16:8 bfloat16:8:foldout} --dataset-dir /tmp/ds
   run 120 bench/profile_train.py --agent pi-hiql --seeds 8 --dtype bfloat16 --chunk 100 --options "${PROFILE_OPTIONS:-foldout}"
   rm -f "$OUT"/*.json
   exit

@@ -67,12 +67,13 @@ class TrainConfig:
     """Dtype of the LayerNorms' elementwise arithmetic: float32 (flax's LayerNorm), or the
     compute dtype (statistics still accumulated in float32; with bfloat16, the normalised
     tensors and their gradients are bfloat16, not float32). Same parameters."""
-    fold_norm: Literal['none', 'weights', 'output'] = 'none'
+    fold_norm: Literal['none', 'weights', 'output'] = 'weights'
     """Leave part of each LayerNorm's work to the Dense after it: 'weights' applies the
     LayerNorm's scale and shift to that Dense's weights instead of to the activations (their
     gradients then come from the weight gradients, not from column sums over the batch);
     'output' also applies the normalisation to the matmul's output (the normalised tensor is
-    never written). The same function and parameters (float32 results agree to rounding)."""
+    never written); 'none': flax's order. The same function and parameters (float32 results
+    agree to rounding); checkpoints move between the settings."""
     flat_optimizer: bool = False
     """Run Adam over all parameters raveled into one vector (one elementwise pass instead of
     one per parameter leaf); the same updates, a different optimiser-state layout."""

@@ -178,7 +178,7 @@ def test_update_options_give_the_same_updates(name):
     the same parameters after several steps."""
     key, batches = jax.random.PRNGKey(6), [make_batch(k) for k in jax.random.split(jax.random.PRNGKey(7), 3)]
     out = {}
-    for opts in ({}, {'flat_optimizer': True}, {'remat': 'dots'}, {'fold_norm': 'weights'},
+    for opts in ({}, {'flat_optimizer': True}, {'remat': 'dots'}, {'fold_norm': 'none'},
                  {'fold_norm': 'output'}):
         cfg = agent_config(name, **opts, **TINY)
         agent = jax.jit(lambda k: make_agent(name, k, OBS, ACT, cfg))(key)

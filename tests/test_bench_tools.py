@@ -56,3 +56,25 @@ def test_loop_body_kernels_and_kernel_names():
     index = hlo_index(MODULE)
     # a GPU trace names the kernel of fusion instruction `x.8` as `x_8`
     assert index['input_add_reduce_fusion_8'] is index['input_add_reduce_fusion.8']
+
+
+def test_train_config_specs():
+    """bench --configs specs: each option sets its field, a spec without a fold option gets
+    TrainConfig's default fold (not the previous spec's), and a bad spec is refused."""
+    import pytest
+
+    from bench.common import op_scope, train_config
+    from mjx_gcrl.config import TrainConfig
+    base = TrainConfig()
+    a = train_config(base, 'bfloat16:8:foldout:compute')
+    assert (a.dtype, a.seeds, a.fold_norm, a.norm_dtype, a.flat_optimizer) == ('bfloat16', 8, 'output', 'compute', False)
+    b = train_config(a, 'float32:2:unfold:flat')
+    assert (b.dtype, b.seeds, b.fold_norm, b.norm_dtype, b.flat_optimizer) == ('float32', 2, 'none', 'float32', True)
+    assert train_config(b, 'bfloat16:8').fold_norm == TrainConfig.fold_norm == 'weights'
+    for bad in ('bfloat16:8:fold:foldout', 'bfloat16:8:fast'):
+        with pytest.raises(SystemExit):
+            train_config(base, bad)
+    # jax 0.10 wraps the scanned update in closed_call, jax 0.11 in eval_jaxpr
+    for wrapper in ('closed_call', 'eval_jaxpr'):
+        assert op_scope(f'jit(_run_chunk)/vmap()/while/body/{wrapper}/transpose(jvp(GCActor))/MLP_0/add') == \
+            'transpose(jvp(GCActor))'
