@@ -136,7 +136,7 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x):
         x = x.astype(self.dtype)
-        pre = None  # a LayerNorm's (scale, shift), for the next Dense
+        pre = None  # what a folded LayerNorm leaves to the next Dense: (scale, shift[, mean, inv])
         n = len(self.hidden_dims)
         for i, size in enumerate(self.hidden_dims):
             if pre is None:
