@@ -8,7 +8,7 @@
 #   bash bench/run_all.sh loops      # MJX's solver while loop against EnvConfig.solver_loop='scan': eval, collect, ant (~9 min)
 #   bash bench/run_all.sh quick      # bars 3, 1 and 2, each beside its baseline (~6 min)
 #   bash bench/run_all.sh diag       # bar 3 under both solver loops; the training kernels mapped to the HLO; training under XLA flags (~8 min)
-#   bash bench/run_all.sh train      # bar 2: TRAIN_CONFIGS beside the host loop, then a kernel profile of PROFILE_OPTIONS (~4 min)
+#   bash bench/run_all.sh train      # bar 2: TRAIN_CONFIGS beside the host loop, then a kernel profile (PROFILE_OPTIONS, e.g. foldout; default: the default program) (~4 min)
 #   bash bench/run_all.sh ant-train  # HIQL beside Pi-HIQL on antmaze-large-navigate (ENV=... for another), 4 seeds
 set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
@@ -56,7 +56,7 @@ if [ "${1:-}" = train ]; then
   timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
   run 300 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 300 \
       --configs ${TRAIN_CONFIGS:-bfloat16:8:unfold bfloat16:8 bfloat16:8:foldout} --dataset-dir /tmp/ds
-  run 120 bench/profile_train.py --agent pi-hiql --seeds 8 --dtype bfloat16 --chunk 100 --options "${PROFILE_OPTIONS:-foldout}"
+  run 120 bench/profile_train.py --agent pi-hiql --seeds 8 --dtype bfloat16 --chunk 100 --options "${PROFILE_OPTIONS:-}"
   rm -f "$OUT"/*.json
   exit
 fi
