@@ -142,6 +142,8 @@ def train_config(base, spec: str):
     (norm_dtype 'compute', flat_optimizer, remat 'dots', fold_norm 'none', 'weights' (the
     default) or 'output')."""
     import dataclasses
+
+    from mjx_gcrl.config import TrainConfig
     dtype, seeds, *opts = spec.split(':')
     folds = {'unfold': 'none', 'fold': 'weights', 'foldout': 'output'}
     if set(opts) - {'compute', 'flat', 'dots', *folds} or len(set(opts) & set(folds)) > 1:
@@ -149,8 +151,7 @@ def train_config(base, spec: str):
                          'unfold, fold, foldout')
     return dataclasses.replace(base, seeds=int(seeds), dtype=dtype, norm_dtype='compute' if 'compute' in opts else 'float32',
                                flat_optimizer='flat' in opts, remat='dots' if 'dots' in opts else 'none',
-                               fold_norm=next((folds[o] for o in opts if o in folds),
-                                              type(base).__dataclass_fields__['fold_norm'].default))
+                               fold_norm=next((folds[o] for o in opts if o in folds), TrainConfig.fold_norm))
 
 
 def trainer_on_env(cfg, **env_changes):

@@ -71,8 +71,9 @@ class EnvConfig:
     `mjx_ls_iterations`; OGBench's XML has 50)."""
     unroll_line_search: bool = False
     """Trace MJX's line search unrolled (`physics.unrolled_line_search`): the same results,
-    less than half the GPU kernels per Newton iteration (`bench/gpu_hlo.py --program eval`),
-    but 2x slower on a CPU and a longer compile. Off: MJX's scanned loop. Untimed on a GPU."""
+    less than half the GPU kernels per Newton iteration (`bench/gpu_hlo.py --program eval`):
+    2-4% faster on an H100 (evaluation 8.39 against 8.58 s, collection 5.70 against 5.95 s),
+    but 20-25% longer to compile there and 2x slower on a CPU. Off: MJX's scanned loop."""
     max_contacts: int | None = None
     """Contacts MJX keeps per env, the deepest first (MJX's max_contact_points; ant only).
     None: the body's `mjx_max_contacts`; 0: all of them."""

@@ -436,8 +436,8 @@ def unrolled_line_search(on: bool = True):
     elementwise work (the point maze's evaluation: 1,100 instead of 2,440 kernels per
     Newton iteration and env step at 8 line-search steps, `bench/gpu_hlo.py --program
     eval`). The arithmetic and its order are the same, so the results are too
-    (tests/test_env.py). On a CPU the unrolled program runs 2x slower and compiles
-    longer, so `EnvConfig.unroll_line_search` leaves it off until a GPU has timed it.
+    (tests/test_env.py). On an H100 it is 2-4% faster, but it compiles 20-25% longer
+    there and runs 2x slower on a CPU, so `EnvConfig.unroll_line_search` leaves it off.
     Thread-local: a trace in another thread is not affected."""
     before = getattr(_TRACING, 'unroll', False)
     _TRACING.unroll = on
