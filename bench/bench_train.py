@@ -60,7 +60,8 @@ def main():
     p.add_argument('--configs', nargs='+', default=['float32:1', 'float32:8', 'bfloat16:8'],
                    help='dtype:seeds[:compute][:flat][:dots][:unfold|:fold|:foldout], e.g. bfloat16:8:compute '
                         '(TrainConfig.norm_dtype compute; flat: TrainConfig.flat_optimizer; dots: TrainConfig.remat; '
-                        'unfold / fold / foldout: TrainConfig.fold_norm none / weights (default) / output)')
+                        'unfold / fold / foldout: TrainConfig.fold_norm none / weights (default) / output; '
+                        'xla / pallas: TrainConfig.frozen_kernel)')
     p.add_argument('--label', default='', help='what differs in this run (e.g. its XLA_FLAGS), for the table')
     p.add_argument('--out-name', default='bench_train.md')
     a = p.parse_args()
@@ -109,6 +110,7 @@ def main():
                              dtype + (f' (LayerNorm in {dtype})' if cfg.norm_dtype == 'compute' else '')
                              + (' (flat Adam)' if cfg.flat_optimizer else '')
                              + f' (LayerNorm fold: {cfg.fold_norm})'
+                             + (f' (frozen passes: {cfg.frozen_kernel})' if cfg.frozen_kernel != 'xla' else '')
                              + (f' (remat {cfg.remat})' if cfg.remat != 'none' else ''), s, f'{ups:,.0f}',
                              f'{ups * s:,.0f}', f'{ups * s / base:.1f}x' if base else '-'])
                 print(rows[-1], flush=True)

@@ -8,6 +8,7 @@
 #   bash bench/run_all.sh loops      # MJX's solver while loop against EnvConfig.solver_loop='scan': eval, collect, ant (~9 min)
 #   bash bench/run_all.sh quick      # bars 3, 1 and 2, each beside its baseline (~6 min)
 #   bash bench/run_all.sh diag       # bar 3 under both solver loops; the training kernels mapped to the HLO; training under XLA flags (~8 min)
+#   bash bench/run_all.sh fused      # bar 2: the frozen passes as fused kernels, alone and in the update, then a profile (~8 min)
 #   bash bench/run_all.sh train      # bar 2: TRAIN_CONFIGS beside the host loop, then a kernel profile (PROFILE_OPTIONS, e.g. foldout; default: the default program) (~4 min)
 #   bash bench/run_all.sh ant-train  # HIQL beside Pi-HIQL on antmaze-large-navigate (ENV=... for another), 4 seeds
 set -u
@@ -49,6 +50,17 @@ if [ "${1:-}" = quick ]; then
   timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
   run 150 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 200 --configs bfloat16:8:unfold bfloat16:8 \
       --dataset-dir /tmp/ds --label 'default XLA flags'
+  rm -f "$OUT"/*.json
+  exit
+fi
+if [ "${1:-}" = fused ]; then
+  # the value net's frozen passes as fused kernels: alone (tile sizes beside XLA's program),
+  # then in the update beside the default program and the host loop, then a profile
+  run 150 bench/bench_fused.py --seeds 8 --batch 1024
+  timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
+  run 220 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 300 \
+      --configs ${TRAIN_CONFIGS:-bfloat16:8:xla bfloat16:8:pallas} --dataset-dir /tmp/ds
+  run 110 bench/profile_train.py --agent pi-hiql --seeds 8 --dtype bfloat16 --chunk 100 --options "${PROFILE_OPTIONS:-pallas}"
   rm -f "$OUT"/*.json
   exit
 fi

@@ -174,12 +174,13 @@ def test_update_options_give_the_same_updates(name):
     """flat_optimizer (Adam over one raveled vector: a different state layout), remat='dots'
     (elementwise work recomputed in the backward pass) and fold_norm (part of each
     LayerNorm's work left to the next Dense: its affine step on the weights, or also its
-    normalisation on the matmul's output) change how an update runs, not what it computes:
-    the same parameters after several steps."""
+    normalisation on the matmul's output) and frozen_kernel (the value net's passes without
+    gradient as fused Pallas kernels, here in Pallas' interpreter) change how an update runs,
+    not what it computes: the same parameters after several steps."""
     key, batches = jax.random.PRNGKey(6), [make_batch(k) for k in jax.random.split(jax.random.PRNGKey(7), 3)]
     out = {}
     for opts in ({}, {'flat_optimizer': True}, {'remat': 'dots'}, {'fold_norm': 'none'},
-                 {'fold_norm': 'output'}):
+                 {'fold_norm': 'output'}, {'frozen_kernel': 'interpret'}):
         cfg = agent_config(name, **opts, **TINY)
         agent = jax.jit(lambda k: make_agent(name, k, OBS, ACT, cfg))(key)
         if not opts:
@@ -201,6 +202,10 @@ def test_update_options_give_the_same_updates(name):
         agent_config(name, remat='all')
     with pytest.raises(ValueError, match="unknown fold_norm 'scale'.*'weights', 'output'"):
         agent_config(name, fold_norm='scale')
+    with pytest.raises(ValueError, match="unknown frozen_kernel 'triton'.*'xla', 'pallas', 'interpret'"):
+        agent_config(name, frozen_kernel='triton')
+    with pytest.raises(ValueError, match="needs layer_norm=True"):
+        agent_config(name, frozen_kernel='pallas', layer_norm=False)
 
 
 def test_gcivl_update_under_jit():

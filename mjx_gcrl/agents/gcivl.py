@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mjx_gcrl import eikonal
+from mjx_gcrl import eikonal, fused
 from mjx_gcrl.agents.hiql import (actor_info, awr_loss, awr_weights, check_remat, ivl_value_loss, loss_grad,
                                   online_value_and_eikonal, optimizer, polyak, prefixed, trainable)
 from mjx_gcrl.eikonal import EikonalConfig, SpeedGeometry
@@ -52,6 +52,9 @@ class GCIVLConfig:
     its scale and shift, applied to the weights; 'output', its normalisation as well, applied
     to the matmul's output; 'none': flax's order. The same function and parameters, fewer
     full-size passes (8 bf16 Pi-HIQL seeds on an H100: +16% for 'weights', +18% for 'output')."""
+    frozen_kernel: str = 'xla'
+    """How the value net's passes without gradient run (the target net's, the actor's AWR
+    weights'): 'xla', 'pallas' or 'interpret' (`fused.FrozenValue`)."""
     flat_optimizer: bool = False
     """Run Adam over all parameters raveled into one vector (`optimizer`); same updates."""
     remat: str = 'none'
@@ -59,6 +62,7 @@ class GCIVLConfig:
 
     def __post_init__(self):
         check_remat(self.remat, self.fold_norm)
+        fused.check_frozen_kernel(self.frozen_kernel, self.layer_norm)
 
 
 class GCIVLNetworks(NamedTuple):
@@ -100,11 +104,16 @@ class GCIVLAgent(flax.struct.PyTreeNode):
     def _value(self, params, s, g):
         return self.nets.value.apply({'params': params}, s, g)
 
+    @property
+    def frozen(self) -> fused.FrozenValue:
+        """The value net for passes no gradient goes through (`config.frozen_kernel`)."""
+        return fused.FrozenValue(self.nets.value, self.config.frozen_kernel)
+
     def value_loss(self, batch, grad_params, v=None):
         """The IVL loss; `v`, when given, is V(s, g) of grad_params' value net, already computed."""
         target = self.params['target_value']
-        next_v_t = self._value(target, batch['next_observations'], batch['value_goals'])
-        v_t = self._value(target, batch['observations'], batch['value_goals'])
+        next_v_t = self.frozen(target, batch['next_observations'], batch['value_goals'])
+        v_t = self.frozen(target, batch['observations'], batch['value_goals'])
         if v is None:
             v = self._value(grad_params['value'], batch['observations'], batch['value_goals'])
         return ivl_value_loss(v, next_v_t, v_t, batch['rewards'], batch['masks'], self.config.discount,
@@ -112,8 +121,8 @@ class GCIVLAgent(flax.struct.PyTreeNode):
 
     def actor_loss(self, batch, grad_params):
         value, goals = self.params['value'], batch['actor_goals']
-        weights, adv = awr_weights(self._value(value, batch['observations'], goals),
-                                   self._value(value, batch['next_observations'], goals), self.config.alpha)
+        weights, adv = awr_weights(self.frozen(value, batch['observations'], goals),
+                                   self.frozen(value, batch['next_observations'], goals), self.config.alpha)
         dist = self.nets.actor.apply({'params': grad_params['actor']},
                                      jnp.concatenate([batch['observations'], goals], -1))
         loss = awr_loss(weights, dist.log_prob(batch['actions']))

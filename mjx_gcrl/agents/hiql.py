@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mjx_gcrl import eikonal
+from mjx_gcrl import eikonal, fused
 from mjx_gcrl.eikonal import EikonalConfig, SpeedGeometry
 from mjx_gcrl.networks import GCActor, GCValue, value_and_state_gradients
 
@@ -186,6 +186,9 @@ class HIQLConfig:
     its scale and shift, applied to the weights; 'output', its normalisation as well, applied
     to the matmul's output; 'none': flax's order. The same function and parameters, fewer
     full-size passes (8 bf16 Pi-HIQL seeds on an H100: +16% for 'weights', +18% for 'output')."""
+    frozen_kernel: str = 'xla'
+    """How the value net's passes without gradient run (the target net's, `actor_value_pass`):
+    'xla', 'pallas' or 'interpret' (`fused.FrozenValue`)."""
     flat_optimizer: bool = False
     """Run Adam over all parameters raveled into one vector (`optimizer`); same updates."""
     remat: str = 'none'
@@ -193,6 +196,7 @@ class HIQLConfig:
 
     def __post_init__(self):
         check_remat(self.remat, self.fold_norm)
+        fused.check_frozen_kernel(self.frozen_kernel, self.layer_norm)
 
 
 class HIQLNetworks(NamedTuple):
@@ -240,12 +244,17 @@ class HIQLAgent(flax.struct.PyTreeNode):
     def _rep(self, params, s, g):
         return self.nets.value.apply({'params': params}, s, g, method=GCValue.rep)
 
+    @property
+    def frozen(self) -> fused.FrozenValue:
+        """The value net for passes no gradient goes through (`config.frozen_kernel`)."""
+        return fused.FrozenValue(self.nets.value, self.config.frozen_kernel)
+
     def value_loss(self, batch, grad_params, v=None):
         """The IVL loss; `v`, when given, is V(s, g) of grad_params' value net, already computed."""
         target = self.params['target_value']
         b = batch['observations'].shape[0]
         # Both target-net passes as one batch of 2B (every sample is independent).
-        v_t_both = self._value(target, jnp.concatenate([batch['next_observations'], batch['observations']]),
+        v_t_both = self.frozen(target, jnp.concatenate([batch['next_observations'], batch['observations']]),
                                jnp.concatenate([batch['value_goals'], batch['value_goals']]))
         next_v_t, v_t = v_t_both[:, :b], v_t_both[:, b:]
         if v is None:
@@ -266,8 +275,8 @@ class HIQLAgent(flax.struct.PyTreeNode):
         low_g, high_g, tgt = batch['low_actor_goals'], batch['high_actor_goals'], batch['high_actor_targets']
         b = obs.shape[0]
         s = jnp.concatenate([obs, nxt, obs, tgt, obs])
-        z = self._rep(value, s, jnp.concatenate([low_g, low_g, high_g, high_g, tgt]))
-        v = self.nets.value.apply({'params': value}, s[:4 * b], z[:4 * b], method=GCValue.from_rep)
+        z = self.frozen.rep(value, s, jnp.concatenate([low_g, low_g, high_g, high_g, tgt]))
+        v = self.frozen.from_rep(value, s[:4 * b], z[:4 * b])
         v = jax.lax.stop_gradient(v.reshape(v.shape[0], 4, b))
         z = jax.lax.stop_gradient(z.reshape(5, b, -1))
         return dict(low_v=v[:, 0], low_next_v=v[:, 1], low_rep=z[0],

@@ -1,0 +1,278 @@
+"""Fused forward passes of the value net's MLPs, for the passes no gradient goes through.
+
+An update evaluates the value net without differentiating it three times: the target net's
+V(s', g) and V(s, g) for the value loss, and the online net's values and representations
+that the actors' AWR weights read (`HIQLAgent.actor_value_pass`). XLA runs each hidden
+layer (Dense -> GELU -> LayerNorm) as a GEMM plus elementwise and reduction kernels that
+write and re-read the full-size activations several times: in the GPU program of 8 bf16
+Pi-HIQL seeds those passes move about 3.6 GB of the update's 10.3 GB.
+
+Here each hidden layer is one Pallas (Triton) kernel. It reads the previous layer's output
+once and writes its own once, with the LayerNorm folded into the matmul that follows it:
+
+    LN(x) @ W + b = inv * (x @ W' - mean * 1^T W') + b',  W' = scale[:, None] * W,
+                                                            b' = shift @ W + b,
+
+so a layer's kernel also writes the row sums of x and x^2 of its output tile, from which
+the next kernel forms mean and inv. The last hidden layer's kernel multiplies its tile by
+the output layer's weights and writes only those partial products. Per MLP pass that is
+about 4 activation-sized transfers instead of about 15.
+
+The same function as `networks.MLP(layer_norm=True)` and the same parameters; the
+arithmetic differs only in rounding (the GEMM's float32 output is normalised before it is
+rounded to the compute dtype). `mlp_reference` is the same computation in jax.numpy, which
+the tests check the kernels against (in Pallas' interpreter on a CPU) and against the
+flax modules. No derivative rules: callers wrap the result in `stop_gradient`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as plgpu
+
+EPS = 1e-6  # networks.LayerNorm's and flax's LayerNorm epsilon
+_SQRT_2_OVER_PI = math.sqrt(2.0 / math.pi)
+
+
+@dataclasses.dataclass(frozen=True)
+class KernelConfig:
+    """Tile sizes and Triton launch parameters of the fused layer kernels."""
+
+    block_m: int = 128
+    """Rows per program."""
+    block_n: int = 128
+    """Output columns per program; a hidden width must be a multiple of it."""
+    block_k: int = 64
+    """Columns of the input read per step of the matmul's loop."""
+    num_warps: int = 8
+    num_stages: int = 3
+
+
+def _gelu(x):
+    """flax's nn.gelu (tanh approximation), in float32."""
+    return 0.5 * x * (1.0 + jnp.tanh(_SQRT_2_OVER_PI * (x + 0.044715 * x * x * x)))
+
+
+def _pad_to(n: int, m: int) -> int:
+    return -(-n // m) * m
+
+
+# ----------------------------------------------------------------------------------------
+# Parameters: flax's MLP tree -> the folded per-layer operands.
+
+
+def fold_mlp(params, dtype):
+    """The operands of the fused passes from an `networks.MLP`'s parameters (layer_norm=True):
+    ([(W0, b0)], [(W'_l, c_l, b'_l) for each later layer]), W' in `dtype`, c = 1^T W' of the
+    rounded W', biases float32."""
+    n = sum(1 for k in params if k.startswith('Dense_'))
+    if n < 2 or any(f'LayerNorm_{i}' not in params for i in range(n - 1)):
+        raise ValueError(f'fold_mlp needs an MLP with LayerNorm after every hidden layer; got {sorted(params)}')
+    first = (params['Dense_0']['kernel'].astype(dtype), params['Dense_0']['bias'].astype(jnp.float32))
+    later = []
+    for i in range(1, n):
+        ln, dense = params[f'LayerNorm_{i - 1}'], params[f'Dense_{i}']
+        w = dense['kernel'].astype(jnp.float32)
+        w_fold = (ln['scale'][:, None] * w).astype(dtype)
+        later.append((w_fold, jnp.sum(w_fold.astype(jnp.float32), axis=0),
+                      ln['bias'] @ w + dense['bias']))
+    return first, later
+
+
+def _stats(s1, s2, d):
+    mean = s1 / d
+    var = jnp.maximum(s2 / d - mean * mean, 0.0)
+    return mean, jax.lax.rsqrt(var + EPS)
+
+
+def mlp_reference(params, x, dtype=jnp.bfloat16):
+    """The fused passes' arithmetic in jax.numpy: MLP(layer_norm=True)(x) for x [N, K]."""
+    (w0, b0), later = fold_mlp(params, dtype)
+    f32 = jnp.float32
+    h = _gelu(jnp.dot(x.astype(dtype), w0, preferred_element_type=f32) + b0).astype(dtype)
+    for i, (w, c, b) in enumerate(later):
+        hf = h.astype(f32)
+        mean, inv = _stats(jnp.sum(hf, -1, keepdims=True), jnp.sum(hf * hf, -1, keepdims=True), h.shape[-1])
+        y = inv * (jnp.dot(h, w, preferred_element_type=f32) - mean * c) + b
+        h = y if i + 1 == len(later) else _gelu(y).astype(dtype)
+    return h
+
+
+# ----------------------------------------------------------------------------------------
+# The kernels. Activations [N, D] in the compute dtype; row sums [D / block_n, N] float32.
+
+
+def _dot(a, b):
+    """a @ b accumulated in float32; float32 operands at full precision (no TF32)."""
+    return plgpu.dot(a, b, allow_tf32=False) if a.dtype == jnp.float32 else plgpu.dot(a, b)
+
+
+def _store_tile(h, o_ref, s1_ref, s2_ref):
+    if o_ref is not None:
+        o_ref[...] = h
+    hf = h.astype(jnp.float32)
+    s1_ref[...] = jnp.sum(hf, axis=1)
+    s2_ref[...] = jnp.sum(hf * hf, axis=1)
+
+
+def _first_kernel(x_ref, w_ref, b_ref, o_ref, s1_ref, s2_ref):
+    y = _dot(x_ref[...], w_ref[...]) + b_ref[...][None, :]
+    _store_tile(_gelu(y).astype(o_ref.dtype), o_ref, s1_ref, s2_ref)
+
+
+def _hidden_tile(x_ref, t1_ref, t2_ref, w_ref, c_ref, b_ref, *, block_k):
+    """GELU(LN(x) @ W + b) for this program's tile, float32 [block_m, block_n]."""
+    d_in = x_ref.shape[1]
+    mean, inv = _stats(jnp.sum(t1_ref[...], axis=0), jnp.sum(t2_ref[...], axis=0), d_in)
+
+    def step(k, acc):
+        cols = pl.ds(pl.multiple_of(k * block_k, block_k), block_k)
+        return acc + _dot(x_ref[:, cols], w_ref[cols, :])
+
+    acc = jax.lax.fori_loop(0, d_in // block_k, step,
+                            jnp.zeros((x_ref.shape[0], w_ref.shape[1]), jnp.float32))
+    y = inv[:, None] * (acc - mean[:, None] * c_ref[...][None, :]) + b_ref[...][None, :]
+    return _gelu(y)
+
+
+def _hidden_kernel(x_ref, t1_ref, t2_ref, w_ref, c_ref, b_ref, o_ref, s1_ref, s2_ref, *, block_k):
+    h = _hidden_tile(x_ref, t1_ref, t2_ref, w_ref, c_ref, b_ref, block_k=block_k)
+    _store_tile(h.astype(o_ref.dtype), o_ref, s1_ref, s2_ref)
+
+
+def _last_kernel(x_ref, t1_ref, t2_ref, w_ref, c_ref, b_ref, wo_ref, p_ref, s1_ref, s2_ref, *, block_k):
+    h = _hidden_tile(x_ref, t1_ref, t2_ref, w_ref, c_ref, b_ref, block_k=block_k).astype(wo_ref.dtype)
+    p_ref[...] = _dot(h, wo_ref[...])
+    _store_tile(h, None, s1_ref, s2_ref)
+
+
+def _compiler_params(kc: KernelConfig):
+    return plgpu.CompilerParams(num_warps=kc.num_warps, num_stages=kc.num_stages)
+
+
+def mlp_forward(params, x, dtype=jnp.bfloat16, kernel: KernelConfig = KernelConfig(), interpret: bool = False):
+    """MLP(layer_norm=True)(x) of an `networks.MLP`'s parameters for x [N, K], as fused kernels:
+    float32 [N, out]. Vmappable (over parameters and inputs). `interpret`: Pallas' interpreter
+    (any backend, slow), which the CPU tests use."""
+    (w0, b0), later = fold_mlp(params, dtype)
+    hidden = [w.shape[0] for w, _, _ in later]
+    n, k0 = x.shape
+    # tiles no larger than the arrays (small test networks); Triton needs powers of 2 >= 16
+    bm = min(kernel.block_m, max(16, 1 << (n - 1).bit_length()))
+    bn, bk = min(kernel.block_n, min(hidden)), min(kernel.block_k, min(hidden))
+    if any(d % bn or d % bk for d in hidden):
+        raise ValueError(f'fused MLP: needs hidden widths a multiple of block_n={bn} and '
+                         f'block_k={bk}; got hidden widths {hidden}')
+    n_pad, k_pad = _pad_to(n, bm), _pad_to(k0, 16)
+    x = jnp.pad(x.astype(dtype), ((0, n_pad - n), (0, k_pad - k0)))
+    w0 = jnp.pad(w0, ((0, k_pad - k0), (0, 0)))
+    call = functools.partial(pl.pallas_call, compiler_params=None if interpret else _compiler_params(kernel),
+                             interpret=interpret)
+    f32 = jnp.float32
+
+    def row_sums_spec(d):  # [d / bn, N]: this program's column block and rows
+        return pl.BlockSpec((None, bm), lambda i, j: (j, i))
+
+    def row_sums_in(d):  # every column block of the previous layer, this program's rows
+        return pl.BlockSpec((d // bn, bm), lambda i, j: (0, i))
+
+    d = w0.shape[1]
+    grid = (n_pad // bm, d // bn)
+    h, s1, s2 = call(
+        _first_kernel, grid=grid,
+        in_specs=[pl.BlockSpec((bm, k_pad), lambda i, j: (i, 0)), pl.BlockSpec((k_pad, bn), lambda i, j: (0, j)),
+                  pl.BlockSpec((bn,), lambda i, j: (j,))],
+        out_specs=[pl.BlockSpec((bm, bn), lambda i, j: (i, j)), row_sums_spec(d), row_sums_spec(d)],
+        out_shape=[jax.ShapeDtypeStruct((n_pad, d), dtype), jax.ShapeDtypeStruct((d // bn, n_pad), f32),
+                   jax.ShapeDtypeStruct((d // bn, n_pad), f32)],
+        name='fused_mlp_first')(x, w0, b0)
+    for w, c, b in later[:-2]:
+        d_in, d = w.shape
+        h, s1, s2 = call(
+            functools.partial(_hidden_kernel, block_k=bk), grid=(n_pad // bm, d // bn),
+            in_specs=[pl.BlockSpec((bm, d_in), lambda i, j: (i, 0)), row_sums_in(d_in), row_sums_in(d_in),
+                      pl.BlockSpec((d_in, bn), lambda i, j: (0, j)), pl.BlockSpec((bn,), lambda i, j: (j,)),
+                      pl.BlockSpec((bn,), lambda i, j: (j,))],
+            out_specs=[pl.BlockSpec((bm, bn), lambda i, j: (i, j)), row_sums_spec(d), row_sums_spec(d)],
+            out_shape=[jax.ShapeDtypeStruct((n_pad, d), dtype), jax.ShapeDtypeStruct((d // bn, n_pad), f32),
+                       jax.ShapeDtypeStruct((d // bn, n_pad), f32)],
+            name='fused_mlp_hidden')(h, s1, s2, w, c, b)
+    wo, co, bo = later[-1]
+    out = wo.shape[1]
+    if len(later) == 1:  # one hidden layer: the output layer reads the first kernel's output
+        mean, inv = _stats(jnp.sum(s1, 0)[:, None], jnp.sum(s2, 0)[:, None], d)
+        return (inv * (jnp.dot(h, wo, preferred_element_type=f32) - mean * co) + bo)[:n]
+    # the last hidden layer with the output layer's partial products
+    w, c, b = later[-2]
+    d_in, d = w.shape
+    o_pad = _pad_to(out, 16)
+    wo_p = jnp.pad(wo, ((0, 0), (0, o_pad - out)))
+    p, s1, s2 = call(
+        functools.partial(_last_kernel, block_k=bk), grid=(n_pad // bm, d // bn),
+        in_specs=[pl.BlockSpec((bm, d_in), lambda i, j: (i, 0)), row_sums_in(d_in), row_sums_in(d_in),
+                  pl.BlockSpec((d_in, bn), lambda i, j: (0, j)), pl.BlockSpec((bn,), lambda i, j: (j,)),
+                  pl.BlockSpec((bn,), lambda i, j: (j,)), pl.BlockSpec((bn, o_pad), lambda i, j: (j, 0))],
+        out_specs=[pl.BlockSpec((None, bm, o_pad), lambda i, j: (j, i, 0)), row_sums_spec(d), row_sums_spec(d)],
+        out_shape=[jax.ShapeDtypeStruct((d // bn, n_pad, o_pad), f32), jax.ShapeDtypeStruct((d // bn, n_pad), f32),
+                   jax.ShapeDtypeStruct((d // bn, n_pad), f32)],
+        name='fused_mlp_last')(h, s1, s2, w, c, b, wo_p)
+    mean, inv = _stats(jnp.sum(s1, 0)[:, None], jnp.sum(s2, 0)[:, None], d)
+    y = inv * (jnp.sum(p, 0)[:, :out] - mean * co) + bo
+    return y[:n]
+
+
+# ----------------------------------------------------------------------------------------
+# A networks.GCValue's frozen passes.
+
+FROZEN_KERNELS = ('xla', 'pallas', 'interpret')
+"""How the value net's frozen passes run: 'xla', the flax modules; 'pallas', the fused
+kernels (a GPU); 'interpret', the fused kernels in Pallas' interpreter (any backend: tests)."""
+
+
+def check_frozen_kernel(frozen_kernel: str, layer_norm: bool = True):
+    """Agent configs call this on construction: an unknown choice, or fused kernels for a value
+    net without LayerNorm (the kernels fold it), is refused before anything compiles."""
+    if frozen_kernel not in FROZEN_KERNELS:
+        raise ValueError(f'unknown frozen_kernel {frozen_kernel!r}; available: '
+                         f'{", ".join(map(repr, FROZEN_KERNELS))}')
+    if frozen_kernel != 'xla' and not layer_norm:
+        raise ValueError(f"frozen_kernel={frozen_kernel!r} fuses the value net's LayerNorms; "
+                         "it needs layer_norm=True (or frozen_kernel='xla')")
+
+
+class FrozenValue:
+    """GCValue's `__call__`, `rep` and `from_rep` for passes no gradient goes through, run as
+    the flax modules ('xla') or as the fused kernels ('pallas', 'interpret'). Outputs as the
+    module's: values [H, N] and representations [N, rep_dim], float32."""
+
+    def __init__(self, net, frozen_kernel: str = 'xla', kernel: KernelConfig = KernelConfig()):
+        check_frozen_kernel(frozen_kernel, net.layer_norm)
+        self.net, self.mode, self.kernel = net, frozen_kernel, kernel
+
+    def _mlp(self, params, x):
+        return mlp_forward(params, x, self.net.dtype, self.kernel, interpret=self.mode == 'interpret')
+
+    def rep(self, params, s, g):
+        from mjx_gcrl.networks import GCValue
+        if self.mode == 'xla':
+            return self.net.apply({'params': params}, s, g, method=GCValue.rep)
+        x = self._mlp(params['goal_rep']['MLP_0'], jnp.concatenate([s, g], axis=-1))
+        return x / jnp.linalg.norm(x, axis=-1, keepdims=True) * math.sqrt(x.shape[-1])
+
+    def from_rep(self, params, s, z):
+        from mjx_gcrl.networks import GCValue
+        if self.mode == 'xla':
+            return self.net.apply({'params': params}, s, z, method=GCValue.from_rep)
+        x = jnp.concatenate([s, z.astype(s.dtype)], axis=-1)
+        v = jax.vmap(self._mlp, in_axes=(0, None))(params['heads'], x)
+        return v[..., 0].astype(jnp.promote_types(self.net.dtype, jnp.float32))
+
+    def __call__(self, params, s, g):
+        z = g if self.net.rep_dim is None else self.rep(params, s, g)
+        return self.from_rep(params, s, z)

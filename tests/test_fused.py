@@ -1,0 +1,74 @@
+"""The fused frozen passes of the value net (`mjx_gcrl.fused`), in Pallas' interpreter on the CPU."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_gcrl import fused
+from mjx_gcrl.networks import MLP, GCValue
+
+
+def _perturb_norms(params, key):
+    """LayerNorm scale and shift away from 1 and 0, so the fold into the next matmul matters."""
+    leaves, tree = jax.tree_util.tree_flatten_with_path(params)
+    keys = jax.random.split(key, len(leaves))
+    return jax.tree_util.tree_unflatten(tree, [
+        v + 0.3 * jax.random.normal(k, v.shape) if 'LayerNorm' in jax.tree_util.keystr(path) else v
+        for (path, v), k in zip(leaves, keys)])
+
+
+@pytest.mark.parametrize('hidden', [(64, 64, 64), (32,)])
+def test_fused_mlp_is_the_flax_mlp(hidden):
+    """float32: the kernels give flax's MLP to rounding, with 2 tiles of rows (one padded) and
+    2 column blocks per layer; bfloat16: no further from float32 than flax's bfloat16 MLP."""
+    out = 10
+    x = 3 * jax.random.normal(jax.random.PRNGKey(1), (40, 4))
+    net = MLP((*hidden, out), layer_norm=True)
+    params = _perturb_norms(net.init(jax.random.PRNGKey(0), x)['params'], jax.random.PRNGKey(2))
+    kc = fused.KernelConfig(block_m=32, block_n=hidden[0] // 2, block_k=16)
+    want = net.apply({'params': params}, x)
+    got = fused.mlp_forward(params, x, jnp.float32, kc, interpret=True)
+    assert got.shape == (40, out) and got.dtype == jnp.float32
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(fused.mlp_reference(params, x, jnp.float32), want, rtol=1e-4, atol=1e-4)
+    err_kernel = np.abs(fused.mlp_forward(params, x, jnp.bfloat16, kc, interpret=True) - want).max()
+    flax_bf16 = MLP((*hidden, out), layer_norm=True, dtype=jnp.bfloat16).apply({'params': params}, x)
+    err_flax = np.abs(flax_bf16.astype(jnp.float32) - want).max()
+    assert 0 < err_kernel <= 1.5 * err_flax, (err_kernel, err_flax)
+    # a planted error: the LayerNorm shift not folded into the bias is seen
+    bad = jax.tree.map(lambda v: v, params)
+    bad['LayerNorm_0']['bias'] = bad['LayerNorm_0']['bias'] + 0.5
+    assert np.abs(fused.mlp_forward(bad, x, jnp.float32, kc, interpret=True) - want).max() > 1e-2
+
+
+@pytest.mark.parametrize('rep_dim', [10, None])
+def test_frozen_value_is_gcvalue(rep_dim):
+    """FrozenValue's __call__, rep and from_rep give GCValue's, vmapped over seeds as the trainer does."""
+    net = GCValue((32, 32), rep_dim=rep_dim)
+    s = 5 * jax.random.normal(jax.random.PRNGKey(1), (3, 24, 2))
+    g = 5 * jax.random.normal(jax.random.PRNGKey(2), (3, 24, 2))
+    params = jax.vmap(lambda k: _perturb_norms(net.init(k, s[0], g[0])['params'], k))(
+        jax.random.split(jax.random.PRNGKey(0), 3))
+    xla, kern = fused.FrozenValue(net, 'xla'), fused.FrozenValue(net, 'interpret')
+    want = jax.vmap(xla)(params, s, g)
+    got = jax.vmap(kern)(params, s, g)
+    assert got.shape == want.shape == (3, 2, 24)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+    assert np.abs(want[:, 0] - want[:, 1]).max() > 1e-3  # two different heads
+    if rep_dim:
+        np.testing.assert_allclose(jax.vmap(kern.rep)(params, s, g), jax.vmap(xla.rep)(params, s, g), rtol=1e-4,
+                                   atol=1e-4)
+
+
+def test_frozen_kernel_refusals():
+    with pytest.raises(ValueError, match="unknown frozen_kernel 'cuda'"):
+        fused.check_frozen_kernel('cuda')
+    with pytest.raises(ValueError, match='needs layer_norm=True'):
+        fused.FrozenValue(GCValue((32,), layer_norm=False), 'pallas')
+    net = MLP((32, 4), layer_norm=False)
+    with pytest.raises(ValueError, match='LayerNorm after every hidden layer'):
+        fused.fold_mlp(net.init(jax.random.PRNGKey(0), jnp.zeros((1, 2)))['params'], jnp.float32)
+    params = MLP((48, 4), layer_norm=True).init(jax.random.PRNGKey(0), jnp.zeros((1, 2)))['params']
+    with pytest.raises(ValueError, match='multiple of block_n=32'):
+        fused.mlp_forward(params, jnp.zeros((4, 2)), jnp.float32, fused.KernelConfig(block_n=32), interpret=True)
