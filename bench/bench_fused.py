@@ -25,8 +25,12 @@ def main():
     p.add_argument('--batch', type=int, default=1024)
     p.add_argument('--reps', type=int, default=50)
     p.add_argument('--dtype', default='bfloat16')
-    p.add_argument('--tiles', nargs='+', default=['128:128:64:8:3', '64:128:64:4:3', '128:64:64:4:3', '64:256:64:8:3'],
-                   help='block_m:block_n:block_k:num_warps:num_stages of each fused variant')
+    p.add_argument('--tiles', nargs='+',
+                   default=['128:128:64:8:3', '128:128:64:8:3:input', '64:128:64:4:3', '64:128:64:4:3:input',
+                            '128:128:128:8:3', '128:128:128:8:3:input', '128:128:64:8:4', '128:256:64:8:3',
+                            '128:256:64:8:3:input', '64:128:128:4:3:input'],
+                   help='block_m:block_n:block_k:num_warps:num_stages[:input] of each fused variant '
+                        '(fused.KernelConfig.parse)')
     p.add_argument('--interpret', action='store_true', help="the kernels in Pallas' interpreter (a CPU smoke run)")
     p.add_argument('--out-name', default='bench_fused.md')
     a = p.parse_args()
@@ -54,8 +58,8 @@ def main():
     ref = jax.jit(actor_pass(fused.FrozenValue(net32, 'xla')))(params, *inputs(jax.random.PRNGKey(1)))
     variants = [('xla (flax modules)', fused.FrozenValue(net, 'xla'))]
     for t in a.tiles:
-        bm, bn, bk, w, st = map(int, t.split(':'))
-        variants.append((f'pallas {t}', fused.FrozenValue(net, 'interpret' if a.interpret else 'pallas', fused.KernelConfig(bm, bn, bk, w, st))))
+        variants.append((f'pallas {t}', fused.FrozenValue(net, 'interpret' if a.interpret else 'pallas',
+                                                          fused.KernelConfig.parse(t))))
     rows, base = [], None
     for name, fv in variants:
         f = actor_pass(fv)

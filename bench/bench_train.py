@@ -15,7 +15,7 @@ import jax
 import numpy as np
 
 from bench.common import table, train_config
-from mjx_gcrl import collect, data
+from mjx_gcrl import collect, data, fused
 from mjx_gcrl.config import TrainConfig
 from mjx_gcrl.trainer import Trainer, seed_keys
 
@@ -62,9 +62,13 @@ def main():
                         '(TrainConfig.norm_dtype compute; flat: TrainConfig.flat_optimizer; dots: TrainConfig.remat; '
                         'unfold / fold / foldout: TrainConfig.fold_norm none / weights (default) / output; '
                         'xla / pallas: TrainConfig.frozen_kernel)')
+    p.add_argument('--fused-tiles', default=None,
+                   help="the frozen passes' kernel tiles for :pallas configs (fused.KernelConfig.parse)")
     p.add_argument('--label', default='', help='what differs in this run (e.g. its XLA_FLAGS), for the table')
     p.add_argument('--out-name', default='bench_train.md')
     a = p.parse_args()
+    if a.fused_tiles:
+        fused.DEFAULT_KERNEL = fused.KernelConfig.parse(a.fused_tiles)
     if a.host_updates < 0:
         raise SystemExit('--host-updates must be >= 0 (0 skips the host-loop baseline)')
     path = os.path.join(a.dataset_dir, collect.file_stem(a.env) + '.npz')
@@ -110,7 +114,8 @@ def main():
                              dtype + (f' (LayerNorm in {dtype})' if cfg.norm_dtype == 'compute' else '')
                              + (' (flat Adam)' if cfg.flat_optimizer else '')
                              + f' (LayerNorm fold: {cfg.fold_norm})'
-                             + (f' (frozen passes: {cfg.frozen_kernel})' if cfg.frozen_kernel != 'xla' else '')
+                             + (f' (frozen passes: {cfg.frozen_kernel} {a.fused_tiles or "default tiles"})'
+                                if cfg.frozen_kernel != 'xla' else '')
                              + (f' (remat {cfg.remat})' if cfg.remat != 'none' else ''), s, f'{ups:,.0f}',
                              f'{ups * s:,.0f}', f'{ups * s / base:.1f}x' if base else '-'])
                 print(rows[-1], flush=True)

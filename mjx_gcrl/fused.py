@@ -52,6 +52,30 @@ class KernelConfig:
     """Columns of the input read per step of the matmul's loop."""
     num_warps: int = 8
     num_stages: int = 3
+    norm: str = 'output'
+    """Where a hidden layer's kernel applies the LayerNorm before its matmul: 'output', folded
+    into the weights and applied to the matmul's float32 output (W' and c prepared by XLA);
+    'input', applied to each input tile inside the matmul's loop, before it is rounded to the
+    compute dtype (flax's order; the weights are only cast)."""
+
+    def __post_init__(self):
+        if self.norm not in ('output', 'input'):
+            raise ValueError(f"KernelConfig.norm must be 'output' or 'input', got {self.norm!r}")
+
+    @classmethod
+    def parse(cls, spec: str) -> 'KernelConfig':
+        """'block_m:block_n:block_k:num_warps:num_stages[:input|:output]', e.g. '128:128:64:8:3:input'."""
+        parts = spec.split(':')
+        if len(parts) not in (5, 6):
+            raise ValueError(f'kernel tiles {spec!r}: expected block_m:block_n:block_k:num_warps:num_stages[:norm]')
+        try:
+            return cls(*map(int, parts[:5]), *parts[5:])
+        except ValueError as e:
+            raise ValueError(f'kernel tiles {spec!r}: {e}') from None
+
+
+DEFAULT_KERNEL = KernelConfig()
+"""The tiles `FrozenValue` uses when given none (benchmarks set it to compare tiles)."""
 
 
 def _gelu(x):
@@ -67,10 +91,12 @@ def _pad_to(n: int, m: int) -> int:
 # Parameters: flax's MLP tree -> the folded per-layer operands.
 
 
-def fold_mlp(params, dtype):
+def fold_mlp(params, dtype, norm: str = 'output'):
     """The operands of the fused passes from an `networks.MLP`'s parameters (layer_norm=True):
-    ([(W0, b0)], [(W'_l, c_l, b'_l) for each later layer]), W' in `dtype`, c = 1^T W' of the
-    rounded W', biases float32."""
+    ((W0, b0), [one tuple per later layer]). A later layer's tuple is (W', c, b'): the previous
+    LayerNorm folded in, W' = scale[:, None] * W in `dtype`, c = 1^T W' of the rounded W',
+    b' = shift @ W + b; with norm='input', a hidden layer's is (W in `dtype`, scale, shift, b)
+    instead (the output layer's stays folded). Vectors float32."""
     n = sum(1 for k in params if k.startswith('Dense_'))
     if n < 2 or any(f'LayerNorm_{i}' not in params for i in range(n - 1)):
         raise ValueError(f'fold_mlp needs an MLP with LayerNorm after every hidden layer; got {sorted(params)}')
@@ -79,6 +105,9 @@ def fold_mlp(params, dtype):
     for i in range(1, n):
         ln, dense = params[f'LayerNorm_{i - 1}'], params[f'Dense_{i}']
         w = dense['kernel'].astype(jnp.float32)
+        if norm == 'input' and i + 1 < n:
+            later.append((w.astype(dtype), ln['scale'], ln['bias'], dense['bias']))
+            continue
         w_fold = (ln['scale'][:, None] * w).astype(dtype)
         later.append((w_fold, jnp.sum(w_fold.astype(jnp.float32), axis=0),
                       ln['bias'] @ w + dense['bias']))
@@ -91,15 +120,19 @@ def _stats(s1, s2, d):
     return mean, jax.lax.rsqrt(var + EPS)
 
 
-def mlp_reference(params, x, dtype=jnp.bfloat16):
+def mlp_reference(params, x, dtype=jnp.bfloat16, norm: str = 'output'):
     """The fused passes' arithmetic in jax.numpy: MLP(layer_norm=True)(x) for x [N, K]."""
-    (w0, b0), later = fold_mlp(params, dtype)
+    (w0, b0), later = fold_mlp(params, dtype, norm)
     f32 = jnp.float32
     h = _gelu(jnp.dot(x.astype(dtype), w0, preferred_element_type=f32) + b0).astype(dtype)
-    for i, (w, c, b) in enumerate(later):
+    for i, (w, u, v, *b) in enumerate(later):
         hf = h.astype(f32)
         mean, inv = _stats(jnp.sum(hf, -1, keepdims=True), jnp.sum(hf * hf, -1, keepdims=True), h.shape[-1])
-        y = inv * (jnp.dot(h, w, preferred_element_type=f32) - mean * c) + b
+        if b:  # norm='input': (W, scale, shift, b)
+            a = ((hf - mean) * inv * u + v).astype(dtype)
+            y = jnp.dot(a, w, preferred_element_type=f32) + b[0]
+        else:
+            y = inv * (jnp.dot(h, w, preferred_element_type=f32) - mean * u) + v
         h = y if i + 1 == len(later) else _gelu(y).astype(dtype)
     return h
 
@@ -126,29 +159,42 @@ def _first_kernel(x_ref, w_ref, b_ref, o_ref, s1_ref, s2_ref):
     _store_tile(_gelu(y).astype(o_ref.dtype), o_ref, s1_ref, s2_ref)
 
 
-def _hidden_tile(x_ref, t1_ref, t2_ref, w_ref, c_ref, b_ref, *, block_k):
-    """GELU(LN(x) @ W + b) for this program's tile, float32 [block_m, block_n]."""
+def _hidden_tile(x_ref, t1_ref, t2_ref, w_ref, u_ref, v_ref, b_ref, *, block_k):
+    """GELU(LN(x) @ W + b) for this program's tile, float32 [block_m, block_n]. b_ref None:
+    (u, v) = (c, b') of the weights with the LayerNorm folded in, applied to the matmul's
+    output; else (u, v) = the LayerNorm's (scale, shift), applied to each input tile."""
     d_in = x_ref.shape[1]
     mean, inv = _stats(jnp.sum(t1_ref[...], axis=0), jnp.sum(t2_ref[...], axis=0), d_in)
+    on_input = b_ref is not None
 
     def step(k, acc):
         cols = pl.ds(pl.multiple_of(k * block_k, block_k), block_k)
-        return acc + _dot(x_ref[:, cols], w_ref[cols, :])
+        a = x_ref[:, cols]
+        if on_input:
+            a = ((a.astype(jnp.float32) - mean[:, None]) * inv[:, None] * u_ref[cols][None, :]
+                 + v_ref[cols][None, :]).astype(x_ref.dtype)
+        return acc + _dot(a, w_ref[cols, :])
 
     acc = jax.lax.fori_loop(0, d_in // block_k, step,
                             jnp.zeros((x_ref.shape[0], w_ref.shape[1]), jnp.float32))
-    y = inv[:, None] * (acc - mean[:, None] * c_ref[...][None, :]) + b_ref[...][None, :]
-    return _gelu(y)
+    if on_input:
+        return _gelu(acc + b_ref[...][None, :])
+    return _gelu(inv[:, None] * (acc - mean[:, None] * u_ref[...][None, :]) + v_ref[...][None, :])
 
 
-def _hidden_kernel(x_ref, t1_ref, t2_ref, w_ref, c_ref, b_ref, o_ref, s1_ref, s2_ref, *, block_k):
-    h = _hidden_tile(x_ref, t1_ref, t2_ref, w_ref, c_ref, b_ref, block_k=block_k)
+def _hidden_kernel(*refs, block_k, on_input):
+    ins, (o_ref, s1_ref, s2_ref) = refs[:-3], refs[-3:]
+    x, t1, t2, w, u, v, *b = ins
+    h = _hidden_tile(x, t1, t2, w, u, v, b[0] if on_input else None, block_k=block_k)
     _store_tile(h.astype(o_ref.dtype), o_ref, s1_ref, s2_ref)
 
 
-def _last_kernel(x_ref, t1_ref, t2_ref, w_ref, c_ref, b_ref, wo_ref, p_ref, s1_ref, s2_ref, *, block_k):
-    h = _hidden_tile(x_ref, t1_ref, t2_ref, w_ref, c_ref, b_ref, block_k=block_k).astype(wo_ref.dtype)
-    p_ref[...] = _dot(h, wo_ref[...])
+def _last_kernel(*refs, block_k, on_input):
+    ins, (p_ref, s1_ref, s2_ref) = refs[:-3], refs[-3:]
+    x, t1, t2, w, u, v, *rest = ins
+    b, wo = (rest[0], rest[1]) if on_input else (None, rest[0])
+    h = _hidden_tile(x, t1, t2, w, u, v, b, block_k=block_k).astype(wo.dtype)
+    p_ref[...] = _dot(h, wo[...])
     _store_tile(h, None, s1_ref, s2_ref)
 
 
@@ -160,8 +206,9 @@ def mlp_forward(params, x, dtype=jnp.bfloat16, kernel: KernelConfig = KernelConf
     """MLP(layer_norm=True)(x) of an `networks.MLP`'s parameters for x [N, K], as fused kernels:
     float32 [N, out]. Vmappable (over parameters and inputs). `interpret`: Pallas' interpreter
     (any backend, slow), which the CPU tests use."""
-    (w0, b0), later = fold_mlp(params, dtype)
-    hidden = [w.shape[0] for w, _, _ in later]
+    on_input = kernel.norm == 'input'
+    (w0, b0), later = fold_mlp(params, dtype, kernel.norm)
+    hidden = [layer[0].shape[0] for layer in later]
     n, k0 = x.shape
     # tiles no larger than the arrays (small test networks); Triton needs powers of 2 >= 16
     bm = min(kernel.block_m, max(16, 1 << (n - 1).bit_length()))
@@ -182,6 +229,12 @@ def mlp_forward(params, x, dtype=jnp.bfloat16, kernel: KernelConfig = KernelConf
     def row_sums_in(d):  # every column block of the previous layer, this program's rows
         return pl.BlockSpec((d // bn, bm), lambda i, j: (0, i))
 
+    def layer_specs(d_in):  # x, its row sums, W's column block, then the layer's vectors
+        vec_in, vec_out = pl.BlockSpec((d_in,), lambda i, j: (0,)), pl.BlockSpec((bn,), lambda i, j: (j,))
+        return ([pl.BlockSpec((bm, d_in), lambda i, j: (i, 0)), row_sums_in(d_in), row_sums_in(d_in),
+                 pl.BlockSpec((d_in, bn), lambda i, j: (0, j))]
+                + ([vec_in, vec_in, vec_out] if on_input else [vec_out, vec_out]))
+
     d = w0.shape[1]
     grid = (n_pad // bm, d // bn)
     h, s1, s2 = call(
@@ -192,36 +245,32 @@ def mlp_forward(params, x, dtype=jnp.bfloat16, kernel: KernelConfig = KernelConf
         out_shape=[jax.ShapeDtypeStruct((n_pad, d), dtype), jax.ShapeDtypeStruct((d // bn, n_pad), f32),
                    jax.ShapeDtypeStruct((d // bn, n_pad), f32)],
         name='fused_mlp_first')(x, w0, b0)
-    for w, c, b in later[:-2]:
-        d_in, d = w.shape
+    for layer in later[:-2]:
+        d_in, d = layer[0].shape
         h, s1, s2 = call(
-            functools.partial(_hidden_kernel, block_k=bk), grid=(n_pad // bm, d // bn),
-            in_specs=[pl.BlockSpec((bm, d_in), lambda i, j: (i, 0)), row_sums_in(d_in), row_sums_in(d_in),
-                      pl.BlockSpec((d_in, bn), lambda i, j: (0, j)), pl.BlockSpec((bn,), lambda i, j: (j,)),
-                      pl.BlockSpec((bn,), lambda i, j: (j,))],
+            functools.partial(_hidden_kernel, block_k=bk, on_input=on_input), grid=(n_pad // bm, d // bn),
+            in_specs=layer_specs(d_in),
             out_specs=[pl.BlockSpec((bm, bn), lambda i, j: (i, j)), row_sums_spec(d), row_sums_spec(d)],
             out_shape=[jax.ShapeDtypeStruct((n_pad, d), dtype), jax.ShapeDtypeStruct((d // bn, n_pad), f32),
                        jax.ShapeDtypeStruct((d // bn, n_pad), f32)],
-            name='fused_mlp_hidden')(h, s1, s2, w, c, b)
+            name='fused_mlp_hidden')(h, s1, s2, *layer)
     wo, co, bo = later[-1]
     out = wo.shape[1]
     if len(later) == 1:  # one hidden layer: the output layer reads the first kernel's output
         mean, inv = _stats(jnp.sum(s1, 0)[:, None], jnp.sum(s2, 0)[:, None], d)
         return (inv * (jnp.dot(h, wo, preferred_element_type=f32) - mean * co) + bo)[:n]
     # the last hidden layer with the output layer's partial products
-    w, c, b = later[-2]
-    d_in, d = w.shape
+    layer = later[-2]
+    d_in, d = layer[0].shape
     o_pad = _pad_to(out, 16)
     wo_p = jnp.pad(wo, ((0, 0), (0, o_pad - out)))
     p, s1, s2 = call(
-        functools.partial(_last_kernel, block_k=bk), grid=(n_pad // bm, d // bn),
-        in_specs=[pl.BlockSpec((bm, d_in), lambda i, j: (i, 0)), row_sums_in(d_in), row_sums_in(d_in),
-                  pl.BlockSpec((d_in, bn), lambda i, j: (0, j)), pl.BlockSpec((bn,), lambda i, j: (j,)),
-                  pl.BlockSpec((bn,), lambda i, j: (j,)), pl.BlockSpec((bn, o_pad), lambda i, j: (j, 0))],
+        functools.partial(_last_kernel, block_k=bk, on_input=on_input), grid=(n_pad // bm, d // bn),
+        in_specs=layer_specs(d_in) + [pl.BlockSpec((bn, o_pad), lambda i, j: (j, 0))],
         out_specs=[pl.BlockSpec((None, bm, o_pad), lambda i, j: (j, i, 0)), row_sums_spec(d), row_sums_spec(d)],
         out_shape=[jax.ShapeDtypeStruct((d // bn, n_pad, o_pad), f32), jax.ShapeDtypeStruct((d // bn, n_pad), f32),
                    jax.ShapeDtypeStruct((d // bn, n_pad), f32)],
-        name='fused_mlp_last')(h, s1, s2, w, c, b, wo_p)
+        name='fused_mlp_last')(h, s1, s2, *layer, wo_p)
     mean, inv = _stats(jnp.sum(s1, 0)[:, None], jnp.sum(s2, 0)[:, None], d)
     y = inv * (jnp.sum(p, 0)[:, :out] - mean * co) + bo
     return y[:n]
@@ -251,9 +300,9 @@ class FrozenValue:
     the flax modules ('xla') or as the fused kernels ('pallas', 'interpret'). Outputs as the
     module's: values [H, N] and representations [N, rep_dim], float32."""
 
-    def __init__(self, net, frozen_kernel: str = 'xla', kernel: KernelConfig = KernelConfig()):
+    def __init__(self, net, frozen_kernel: str = 'xla', kernel: KernelConfig | None = None):
         check_frozen_kernel(frozen_kernel, net.layer_norm)
-        self.net, self.mode, self.kernel = net, frozen_kernel, kernel
+        self.net, self.mode, self.kernel = net, frozen_kernel, kernel or DEFAULT_KERNEL
 
     def _mlp(self, params, x):
         return mlp_forward(params, x, self.net.dtype, self.kernel, interpret=self.mode == 'interpret')
