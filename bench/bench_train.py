@@ -16,7 +16,7 @@ import numpy as np
 
 from bench.common import table, train_config
 from mjx_gcrl import collect, data, fused
-from mjx_gcrl.config import TrainConfig
+from mjx_gcrl.config import TrainConfig, resolve_frozen_kernel
 from mjx_gcrl.trainer import Trainer, seed_keys
 
 
@@ -61,7 +61,7 @@ def main():
                    help='dtype:seeds[:compute][:flat][:dots][:unfold|:fold|:foldout], e.g. bfloat16:8:compute '
                         '(TrainConfig.norm_dtype compute; flat: TrainConfig.flat_optimizer; dots: TrainConfig.remat; '
                         'unfold / fold / foldout: TrainConfig.fold_norm none / weights (default) / output; '
-                        'xla / pallas: TrainConfig.frozen_kernel)')
+                        'xla / pallas / auto: TrainConfig.frozen_kernel, default auto: pallas on a GPU in bfloat16)')
     p.add_argument('--fused-tiles', default=None,
                    help="the frozen passes' kernel tiles for :pallas configs (fused.KernelConfig.parse)")
     p.add_argument('--label', default='', help='what differs in this run (e.g. its XLA_FLAGS), for the table')
@@ -114,8 +114,8 @@ def main():
                              dtype + (f' (LayerNorm in {dtype})' if cfg.norm_dtype == 'compute' else '')
                              + (' (flat Adam)' if cfg.flat_optimizer else '')
                              + f' (LayerNorm fold: {cfg.fold_norm})'
-                             + (f' (frozen passes: {cfg.frozen_kernel} {a.fused_tiles or "default tiles"})'
-                                if cfg.frozen_kernel != 'xla' else '')
+                             + (f' (frozen passes: pallas, {a.fused_tiles or "default tiles"})'
+                                if resolve_frozen_kernel(cfg) == 'pallas' else '')
                              + (f' (remat {cfg.remat})' if cfg.remat != 'none' else ''), s, f'{ups:,.0f}',
                              f'{ups * s:,.0f}', f'{ups * s / base:.1f}x' if base else '-'])
                 print(rows[-1], flush=True)

@@ -141,17 +141,17 @@ def train_config(base, spec: str):
     """base (a TrainConfig) with a --configs spec applied:
     dtype:seeds[:compute][:flat][:dots][:unfold|:fold|:foldout][:xla|:pallas]
     (norm_dtype 'compute', flat_optimizer, remat 'dots', fold_norm 'none', 'weights' or
-    'output', frozen_kernel 'xla' or 'pallas'; a choice left out is TrainConfig's default)."""
+    'output', frozen_kernel 'xla', 'pallas' or 'auto'; a choice left out is TrainConfig's default)."""
     import dataclasses
 
     from mjx_gcrl.config import TrainConfig
     dtype, seeds, *opts = spec.split(':')
     folds = {'unfold': 'none', 'fold': 'weights', 'foldout': 'output'}
-    kernels = ('xla', 'pallas')
+    kernels = ('xla', 'pallas', 'auto')
     if (set(opts) - {'compute', 'flat', 'dots', *folds, *kernels} or len(set(opts) & set(folds)) > 1
             or len(set(opts) & set(kernels)) > 1):
         raise SystemExit(f'--configs {spec}: options after dtype:seeds are compute, flat, dots, one of '
-                         'unfold, fold, foldout and one of xla, pallas')
+                         'unfold, fold, foldout and one of xla, pallas, auto')
     return dataclasses.replace(base, seeds=int(seeds), dtype=dtype, norm_dtype='compute' if 'compute' in opts else 'float32',
                                flat_optimizer='flat' in opts, remat='dots' if 'dots' in opts else 'none',
                                fold_norm=next((folds[o] for o in opts if o in folds), TrainConfig.fold_norm),

@@ -74,12 +74,13 @@ class TrainConfig:
     'output' also applies the normalisation to the matmul's output (the normalised tensor is
     never written); 'none': flax's order. The same function and parameters (float32 results
     agree to rounding); checkpoints move between the settings."""
-    frozen_kernel: Literal['xla', 'pallas', 'interpret'] = 'xla'
+    frozen_kernel: Literal['auto', 'xla', 'pallas', 'interpret'] = 'auto'
     """How the value net's passes that no gradient goes through run (the target net's, and the
     one the actors' AWR weights read): 'xla', the flax modules; 'pallas', fused Pallas kernels,
-    one per hidden layer, with the LayerNorms folded into the matmuls (a GPU;
-    `mjx_gcrl.fused`); 'interpret', the same kernels in Pallas' interpreter (any backend, slow:
-    for tests). The same function and parameters."""
+    one per hidden layer, with the LayerNorms folded in (a GPU; `mjx_gcrl.fused`); 'interpret',
+    the same kernels in Pallas' interpreter (any backend, slow: for tests); 'auto', 'pallas'
+    for bfloat16 on a GPU (+18% seed-updates/s for 8 Pi-HIQL seeds on an H100), else 'xla'.
+    The same function and parameters."""
     flat_optimizer: bool = False
     """Run Adam over all parameters raveled into one vector (one elementwise pass instead of
     one per parameter leaf); the same updates, a different optimiser-state layout."""
@@ -140,6 +141,14 @@ def check(cfg: TrainConfig) -> TrainConfig:
     return cfg
 
 
+def resolve_frozen_kernel(cfg: TrainConfig) -> str:
+    """TrainConfig.frozen_kernel with 'auto' decided: the fused kernels for bfloat16 on a GPU."""
+    if cfg.frozen_kernel != 'auto':
+        return cfg.frozen_kernel
+    import jax
+    return 'pallas' if cfg.dtype == 'bfloat16' and jax.default_backend() == 'gpu' else 'xla'
+
+
 def chunk_steps(cfg: TrainConfig) -> int:
     return min(cfg.log_interval, cfg.eval_interval, cfg.train_steps)
 
@@ -153,7 +162,7 @@ def presets(cfg: TrainConfig):
     is_hiql = cfg.agent.endswith('hiql')
     discount = cfg.discount or (0.995 if maze == 'giant' or body == 'humanoid' else 0.99)
     over: dict = dict(discount=discount, dtype=cfg.dtype, norm_in_dtype=cfg.norm_dtype == 'compute',
-                      fold_norm=cfg.fold_norm, frozen_kernel=cfg.frozen_kernel,
+                      fold_norm=cfg.fold_norm, frozen_kernel=resolve_frozen_kernel(cfg),
                       flat_optimizer=cfg.flat_optimizer, remat=cfg.remat)
     if cfg.hidden_dims is not None:
         over.update(actor_hidden_dims=tuple(cfg.hidden_dims), value_hidden_dims=tuple(cfg.hidden_dims))
