@@ -65,7 +65,7 @@ if [ "${1:-}" = fused ]; then
       --configs ${TRAIN_CONFIGS:-bfloat16:8:xla bfloat16:8:pallas} --dataset-dir /tmp/ds
   run 120 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 0 --configs bfloat16:8:pallas \
       --fused-tiles "$best" --dataset-dir /tmp/ds --out-name bench_train_tiles.md --label "tiles $best"
-  run 110 bench/profile_train.py --agent pi-hiql --seeds 8 --dtype bfloat16 --chunk 100 --options pallas --fused-tiles "$best"
+  run 110 bench/profile_train.py --agent pi-hiql --seeds 8 --dtype bfloat16 --chunk 100 --options pallas --fused-tiles "$best" --top 400
   rm -f "$OUT"/*.json
   exit
 fi
