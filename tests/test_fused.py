@@ -72,3 +72,14 @@ def test_frozen_kernel_refusals():
     params = MLP((48, 4), layer_norm=True).init(jax.random.PRNGKey(0), jnp.zeros((1, 2)))['params']
     with pytest.raises(ValueError, match='multiple of block_n=32'):
         fused.mlp_forward(params, jnp.zeros((4, 2)), jnp.float32, fused.KernelConfig(block_n=32), interpret=True)
+
+
+def test_auto_picks_the_kernels_for_bfloat16_on_a_gpu(monkeypatch):
+    from mjx_gcrl.config import TrainConfig, presets, resolve_frozen_kernel
+    assert resolve_frozen_kernel(TrainConfig(dtype='bfloat16')) == 'xla'  # this CPU
+    assert presets(TrainConfig(dtype='bfloat16'))[0].frozen_kernel == 'xla'
+    monkeypatch.setattr(jax, 'default_backend', lambda: 'gpu')
+    assert resolve_frozen_kernel(TrainConfig(dtype='bfloat16')) == 'pallas'
+    assert presets(TrainConfig(dtype='bfloat16', agent='pi-gcivl'))[0].frozen_kernel == 'pallas'
+    assert resolve_frozen_kernel(TrainConfig(dtype='float32')) == 'xla'
+    assert resolve_frozen_kernel(TrainConfig(dtype='bfloat16', frozen_kernel='xla')) == 'xla'
