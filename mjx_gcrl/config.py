@@ -79,8 +79,8 @@ class TrainConfig:
     one the actors' AWR weights read): 'xla', the flax modules; 'pallas', fused Pallas kernels,
     one per hidden layer, with the LayerNorms folded in (a GPU; `mjx_gcrl.fused`); 'interpret',
     the same kernels in Pallas' interpreter (any backend, slow: for tests); 'auto', 'pallas'
-    for bfloat16 on a GPU (+18% seed-updates/s for 8 Pi-HIQL seeds on an H100), else 'xla'.
-    The same function and parameters."""
+    for bfloat16 on a single GPU (+18% seed-updates/s for 8 Pi-HIQL seeds on an H100), else
+    'xla'. The same function and parameters."""
     flat_optimizer: bool = False
     """Run Adam over all parameters raveled into one vector (one elementwise pass instead of
     one per parameter leaf); the same updates, a different optimiser-state layout."""
@@ -142,11 +142,20 @@ def check(cfg: TrainConfig) -> TrainConfig:
 
 
 def resolve_frozen_kernel(cfg: TrainConfig) -> str:
-    """TrainConfig.frozen_kernel with 'auto' decided: the fused kernels for bfloat16 on a GPU."""
-    if cfg.frozen_kernel != 'auto':
-        return cfg.frozen_kernel
+    """TrainConfig.frozen_kernel with 'auto' decided: the fused kernels for bfloat16 on one GPU.
+
+    XLA's partitioner cannot split a Pallas call over a mesh (it would gather every seed onto
+    every device), so 'pallas' is refused for a run over several devices."""
     import jax
-    return 'pallas' if cfg.dtype == 'bfloat16' and jax.default_backend() == 'gpu' else 'xla'
+
+    from mjx_gcrl import sharding
+    devices = sharding.mesh_size(cfg.devices, cfg.seeds)
+    if cfg.frozen_kernel == 'auto':
+        return 'pallas' if cfg.dtype == 'bfloat16' and jax.default_backend() == 'gpu' and devices == 1 else 'xla'
+    if cfg.frozen_kernel == 'pallas' and devices > 1:
+        raise ValueError(f"frozen_kernel='pallas' runs on one device, and this run spreads its seeds over {devices}; "
+                         "pass --devices 1, or --frozen-kernel xla (or auto, which picks xla here)")
+    return cfg.frozen_kernel
 
 
 def chunk_steps(cfg: TrainConfig) -> int:

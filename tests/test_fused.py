@@ -83,3 +83,15 @@ def test_auto_picks_the_kernels_for_bfloat16_on_a_gpu(monkeypatch):
     assert presets(TrainConfig(dtype='bfloat16', agent='pi-gcivl'))[0].frozen_kernel == 'pallas'
     assert resolve_frozen_kernel(TrainConfig(dtype='float32')) == 'xla'
     assert resolve_frozen_kernel(TrainConfig(dtype='bfloat16', frozen_kernel='xla')) == 'xla'
+
+
+def test_pallas_is_refused_over_several_devices(monkeypatch):
+    """XLA cannot partition a Pallas call over the seed mesh: 'auto' keeps XLA's passes there,
+    and an explicit 'pallas' is refused with the way out."""
+    from mjx_gcrl.config import TrainConfig, resolve_frozen_kernel
+    monkeypatch.setattr(jax, 'default_backend', lambda: 'gpu')
+    monkeypatch.setattr(jax, 'device_count', lambda: 2)
+    assert resolve_frozen_kernel(TrainConfig(dtype='bfloat16', seeds=8)) == 'xla'
+    assert resolve_frozen_kernel(TrainConfig(dtype='bfloat16', seeds=8, devices=1)) == 'pallas'
+    with pytest.raises(ValueError, match='runs on one device.*spreads its seeds over 2'):
+        resolve_frozen_kernel(TrainConfig(dtype='bfloat16', seeds=8, frozen_kernel='pallas'))
