@@ -95,7 +95,7 @@ def main():
                 one, info = upd(one, host_sample(rng, host, cfg.batch_size, tr.sampler_cfg))
             jax.block_until_ready(one)
             base = a.host_updates / (time.perf_counter() - t0)
-            rows.append([agent, 'host loop (baseline)', 'float32', 1, f'{base:,.0f}', f'{base:,.0f}', '1.0x'])
+            rows.append([agent, 'host loop (baseline)', 'float32', 1, f'{base:,.0f}', f'{base:,.0f}', '1.0x', '-', '-'])
             print(rows[-1], flush=True)
         for spec in a.configs:
                 cfg = train_config(cfg, spec)
@@ -116,12 +116,16 @@ def main():
                              + f' (LayerNorm fold: {cfg.fold_norm})'
                              + (f' (frozen passes: pallas, {a.fused_tiles or "default tiles"})'
                                 if resolve_frozen_kernel(cfg) == 'pallas' else '')
+                             + (' (frozen passes: interpreted kernels)' if cfg.frozen_kernel == 'interpret' else '')
                              + (f' (remat {cfg.remat})' if cfg.remat != 'none' else ''), s, f'{ups:,.0f}',
-                             f'{ups * s:,.0f}', f'{ups * s / base:.1f}x' if base else '-'])
+                             f'{ups * s:,.0f}', f'{ups * s / base:.1f}x' if base else '-',
+                             # the same seeds and batches in every config: what it computes, side by side
+                             f"{float(np.mean(m['value/loss'])):.4f}", f"{float(np.mean(m['total_loss'])):.4f}"])
                 print(rows[-1], flush=True)
     label = f' ({a.label})' if a.label else ''
     table(f'training throughput{label}, {a.env}, batch 1024, on {jax.devices()[0].device_kind}',
-          ['agent', 'loop', 'dtype', 'seeds', 'updates/s', 'seed-updates/s', 'vs host loop'], rows, a.out_name)
+          ['agent', 'loop', 'dtype', 'seeds', 'updates/s', 'seed-updates/s', 'vs host loop',
+           f'value loss, updates {a.chunk + 1}-{2 * a.chunk}', 'total loss'], rows, a.out_name)
 
 
 if __name__ == '__main__':

@@ -147,11 +147,11 @@ def train_config(base, spec: str):
     from mjx_gcrl.config import TrainConfig
     dtype, seeds, *opts = spec.split(':')
     folds = {'unfold': 'none', 'fold': 'weights', 'foldout': 'output'}
-    kernels = ('xla', 'pallas', 'auto')
+    kernels = ('xla', 'pallas', 'auto', 'interpret')
     if (set(opts) - {'compute', 'flat', 'dots', *folds, *kernels} or len(set(opts) & set(folds)) > 1
             or len(set(opts) & set(kernels)) > 1):
         raise SystemExit(f'--configs {spec}: options after dtype:seeds are compute, flat, dots, one of '
-                         'unfold, fold, foldout and one of xla, pallas, auto')
+                         'unfold, fold, foldout and one of xla, pallas, auto, interpret')
     return dataclasses.replace(base, seeds=int(seeds), dtype=dtype, norm_dtype='compute' if 'compute' in opts else 'float32',
                                flat_optimizer='flat' in opts, remat='dots' if 'dots' in opts else 'none',
                                fold_norm=next((folds[o] for o in opts if o in folds), TrainConfig.fold_norm),
