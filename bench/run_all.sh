@@ -54,18 +54,21 @@ if [ "${1:-}" = quick ]; then
   exit
 fi
 if [ "${1:-}" = fused ]; then
-  # the value net's frozen passes as fused kernels: alone (tile sizes beside XLA's program),
-  # then in the update (the default tiles and the fastest alone) beside the default program
-  # and the host loop, then a profile with the fastest tiles
-  run 150 bench/bench_fused.py --seeds 8 --batch 1024
+  # the value net's frozen passes as fused kernels: alone (FUSED_TILES, tile sizes beside
+  # XLA's program), then in the update (the default tiles, and the fastest alone when they
+  # differ) beside the default program and the host loop, then a profile (PROFILE=0: none)
+  run 150 bench/bench_fused.py --seeds 8 --batch 1024 ${FUSED_TILES:+--tiles $FUSED_TILES}
   best=$(python3 -c "import json; r=[x for x in json.load(open('$OUT/bench_fused.json'))['rows'] if x[0].startswith('pallas') and x[1] != '-']; print(min(r, key=lambda x: float(x[1]))[0].split()[1])" 2>/dev/null || echo 128:128:64:8:3)
-  echo "fastest tiles alone: $best"
+  same=$(python3 -c "from mjx_gcrl import fused; print(int(fused.KernelConfig.parse('$best') == fused.DEFAULT_KERNEL))" 2>/dev/null || echo 0)
+  echo "fastest tiles alone: $best (the default: $same)"
   timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
   run 200 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 300 \
       --configs ${TRAIN_CONFIGS:-bfloat16:8:xla bfloat16:8:pallas} --dataset-dir /tmp/ds
-  run 120 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 0 --configs bfloat16:8:pallas \
-      --fused-tiles "$best" --dataset-dir /tmp/ds --out-name bench_train_tiles.md --label "tiles $best"
-  run 110 bench/profile_train.py --agent pi-hiql --seeds 8 --dtype bfloat16 --chunk 100 --options pallas --fused-tiles "$best" --top 400
+  [ "$same" = 1 ] || run 120 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 0 \
+      --configs bfloat16:8:pallas --fused-tiles "$best" --dataset-dir /tmp/ds --out-name bench_train_tiles.md \
+      --label "tiles $best"
+  [ "${PROFILE:-1}" = 0 ] || run 110 bench/profile_train.py --agent pi-hiql --seeds 8 --dtype bfloat16 --chunk 100 \
+      --options pallas --fused-tiles "$best" --top 400
   rm -f "$OUT"/*.json
   exit
 fi

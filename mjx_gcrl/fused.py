@@ -57,17 +57,23 @@ class KernelConfig:
     into the weights and applied to the matmul's float32 output (W' and c prepared by XLA);
     'input', applied to each input tile inside the matmul's loop, before it is rounded to the
     compute dtype (flax's order; the weights are only cast)."""
+    tanh: str = 'exact'
+    """The GELU's tanh in the kernels: 'exact' (libdevice's tanhf, a few dozen instructions)
+    or 'approx' (the GPU's tanh.approx.f32 instruction, relative error about 2^-11, far
+    below the bfloat16 rounding of the result). Pallas' interpreter runs 'exact' either way."""
 
     def __post_init__(self):
         if self.norm not in ('output', 'input'):
             raise ValueError(f"KernelConfig.norm must be 'output' or 'input', got {self.norm!r}")
+        if self.tanh not in ('exact', 'approx'):
+            raise ValueError(f"KernelConfig.tanh must be 'exact' or 'approx', got {self.tanh!r}")
 
     @classmethod
     def parse(cls, spec: str) -> 'KernelConfig':
-        """'block_m:block_n:block_k:num_warps:num_stages[:input|:output]', e.g. '128:128:64:8:3:input'."""
+        """'block_m:block_n:block_k:num_warps:num_stages[:norm[:tanh]]', e.g. '128:128:64:8:3:output:approx'."""
         parts = spec.split(':')
-        if len(parts) not in (5, 6):
-            raise ValueError(f'kernel tiles {spec!r}: expected block_m:block_n:block_k:num_warps:num_stages[:norm]')
+        if len(parts) not in (5, 6, 7):
+            raise ValueError(f'kernel tiles {spec!r}: expected block_m:block_n:block_k:num_warps:num_stages[:norm[:tanh]]')
         try:
             return cls(*map(int, parts[:5]), *parts[5:])
         except ValueError as e:
@@ -78,9 +84,9 @@ DEFAULT_KERNEL = KernelConfig()
 """The tiles `FrozenValue` uses when given none (benchmarks set it to compare tiles)."""
 
 
-def _gelu(x):
+def _gelu(x, tanh=jnp.tanh):
     """flax's nn.gelu (tanh approximation), in float32."""
-    return 0.5 * x * (1.0 + jnp.tanh(_SQRT_2_OVER_PI * (x + 0.044715 * x * x * x)))
+    return 0.5 * x * (1.0 + tanh(_SQRT_2_OVER_PI * (x + 0.044715 * x * x * x)))
 
 
 def _pad_to(n: int, m: int) -> int:
@@ -154,12 +160,12 @@ def _store_tile(h, o_ref, s1_ref, s2_ref):
     s2_ref[...] = jnp.sum(hf * hf, axis=1)
 
 
-def _first_kernel(x_ref, w_ref, b_ref, o_ref, s1_ref, s2_ref):
+def _first_kernel(x_ref, w_ref, b_ref, o_ref, s1_ref, s2_ref, *, tanh):
     y = _dot(x_ref[...], w_ref[...]) + b_ref[...][None, :]
-    _store_tile(_gelu(y).astype(o_ref.dtype), o_ref, s1_ref, s2_ref)
+    _store_tile(_gelu(y, tanh).astype(o_ref.dtype), o_ref, s1_ref, s2_ref)
 
 
-def _hidden_tile(x_ref, t1_ref, t2_ref, w_ref, u_ref, v_ref, b_ref, *, block_k):
+def _hidden_tile(x_ref, t1_ref, t2_ref, w_ref, u_ref, v_ref, b_ref, *, block_k, tanh):
     """GELU(LN(x) @ W + b) for this program's tile, float32 [block_m, block_n]. b_ref None:
     (u, v) = (c, b') of the weights with the LayerNorm folded in, applied to the matmul's
     output; else (u, v) = the LayerNorm's (scale, shift), applied to each input tile."""
@@ -178,22 +184,22 @@ def _hidden_tile(x_ref, t1_ref, t2_ref, w_ref, u_ref, v_ref, b_ref, *, block_k):
     acc = jax.lax.fori_loop(0, d_in // block_k, step,
                             jnp.zeros((x_ref.shape[0], w_ref.shape[1]), jnp.float32))
     if on_input:
-        return _gelu(acc + b_ref[...][None, :])
-    return _gelu(inv[:, None] * (acc - mean[:, None] * u_ref[...][None, :]) + v_ref[...][None, :])
+        return _gelu(acc + b_ref[...][None, :], tanh)
+    return _gelu(inv[:, None] * (acc - mean[:, None] * u_ref[...][None, :]) + v_ref[...][None, :], tanh)
 
 
-def _hidden_kernel(*refs, block_k, on_input):
+def _hidden_kernel(*refs, block_k, on_input, tanh):
     ins, (o_ref, s1_ref, s2_ref) = refs[:-3], refs[-3:]
     x, t1, t2, w, u, v, *b = ins
-    h = _hidden_tile(x, t1, t2, w, u, v, b[0] if on_input else None, block_k=block_k)
+    h = _hidden_tile(x, t1, t2, w, u, v, b[0] if on_input else None, block_k=block_k, tanh=tanh)
     _store_tile(h.astype(o_ref.dtype), o_ref, s1_ref, s2_ref)
 
 
-def _last_kernel(*refs, block_k, on_input):
+def _last_kernel(*refs, block_k, on_input, tanh):
     ins, (p_ref, s1_ref, s2_ref) = refs[:-3], refs[-3:]
     x, t1, t2, w, u, v, *rest = ins
     b, wo = (rest[0], rest[1]) if on_input else (None, rest[0])
-    h = _hidden_tile(x, t1, t2, w, u, v, b, block_k=block_k).astype(wo.dtype)
+    h = _hidden_tile(x, t1, t2, w, u, v, b, block_k=block_k, tanh=tanh).astype(wo.dtype)
     p_ref[...] = _dot(h, wo[...])
     _store_tile(h, None, s1_ref, s2_ref)
 
@@ -207,6 +213,7 @@ def mlp_forward(params, x, dtype=jnp.bfloat16, kernel: KernelConfig = KernelConf
     float32 [N, out]. Vmappable (over parameters and inputs). `interpret`: Pallas' interpreter
     (any backend, slow), which the CPU tests use."""
     on_input = kernel.norm == 'input'
+    tanh = plgpu.approx_tanh if kernel.tanh == 'approx' and not interpret else jnp.tanh
     (w0, b0), later = fold_mlp(params, dtype, kernel.norm)
     hidden = [layer[0].shape[0] for layer in later]
     n, k0 = x.shape
@@ -238,7 +245,7 @@ def mlp_forward(params, x, dtype=jnp.bfloat16, kernel: KernelConfig = KernelConf
     d = w0.shape[1]
     grid = (n_pad // bm, d // bn)
     h, s1, s2 = call(
-        _first_kernel, grid=grid,
+        functools.partial(_first_kernel, tanh=tanh), grid=grid,
         in_specs=[pl.BlockSpec((bm, k_pad), lambda i, j: (i, 0)), pl.BlockSpec((k_pad, bn), lambda i, j: (0, j)),
                   pl.BlockSpec((bn,), lambda i, j: (j,))],
         out_specs=[pl.BlockSpec((bm, bn), lambda i, j: (i, j)), row_sums_spec(d), row_sums_spec(d)],
@@ -248,7 +255,7 @@ def mlp_forward(params, x, dtype=jnp.bfloat16, kernel: KernelConfig = KernelConf
     for layer in later[:-2]:
         d_in, d = layer[0].shape
         h, s1, s2 = call(
-            functools.partial(_hidden_kernel, block_k=bk, on_input=on_input), grid=(n_pad // bm, d // bn),
+            functools.partial(_hidden_kernel, block_k=bk, on_input=on_input, tanh=tanh), grid=(n_pad // bm, d // bn),
             in_specs=layer_specs(d_in),
             out_specs=[pl.BlockSpec((bm, bn), lambda i, j: (i, j)), row_sums_spec(d), row_sums_spec(d)],
             out_shape=[jax.ShapeDtypeStruct((n_pad, d), dtype), jax.ShapeDtypeStruct((d // bn, n_pad), f32),
@@ -265,7 +272,7 @@ def mlp_forward(params, x, dtype=jnp.bfloat16, kernel: KernelConfig = KernelConf
     o_pad = _pad_to(out, 16)
     wo_p = jnp.pad(wo, ((0, 0), (0, o_pad - out)))
     p, s1, s2 = call(
-        functools.partial(_last_kernel, block_k=bk, on_input=on_input), grid=(n_pad // bm, d // bn),
+        functools.partial(_last_kernel, block_k=bk, on_input=on_input, tanh=tanh), grid=(n_pad // bm, d // bn),
         in_specs=layer_specs(d_in) + [pl.BlockSpec((bn, o_pad), lambda i, j: (j, 0))],
         out_specs=[pl.BlockSpec((None, bm, o_pad), lambda i, j: (j, i, 0)), row_sums_spec(d), row_sums_spec(d)],
         out_shape=[jax.ShapeDtypeStruct((d // bn, n_pad, o_pad), f32), jax.ShapeDtypeStruct((d // bn, n_pad), f32),
