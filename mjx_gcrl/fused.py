@@ -22,7 +22,8 @@ The same function as `networks.MLP(layer_norm=True)` and the same parameters; th
 arithmetic differs only in rounding (the GEMM's float32 output is normalised before it is
 rounded to the compute dtype). `mlp_reference` is the same computation in jax.numpy, which
 the tests check the kernels against (in Pallas' interpreter on a CPU) and against the
-flax modules. No derivative rules: callers wrap the result in `stop_gradient`.
+flax modules. No derivative rules: `FrozenValue` stops gradients at the kernels' inputs,
+as its passes need none.
 """
 
 from __future__ import annotations
@@ -312,6 +313,7 @@ class FrozenValue:
         self.net, self.mode, self.kernel = net, frozen_kernel, kernel or DEFAULT_KERNEL
 
     def _mlp(self, params, x):
+        params, x = jax.lax.stop_gradient((params, x))  # the kernels have no derivative rules
         return mlp_forward(params, x, self.net.dtype, self.kernel, interpret=self.mode == 'interpret')
 
     def rep(self, params, s, g):

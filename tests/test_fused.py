@@ -95,3 +95,14 @@ def test_pallas_is_refused_over_several_devices(monkeypatch):
     assert resolve_frozen_kernel(TrainConfig(dtype='bfloat16', seeds=8, devices=1)) == 'pallas'
     with pytest.raises(ValueError, match='runs on one device.*spreads its seeds over 2'):
         resolve_frozen_kernel(TrainConfig(dtype='bfloat16', seeds=8, frozen_kernel='pallas'))
+
+
+def test_frozen_value_passes_no_gradient():
+    """The fused passes are frozen: a gradient through them is zero (XLA's passes would give one)."""
+    net = GCValue((32, 32), rep_dim=4)
+    s, g = jnp.ones((8, 2)), jnp.zeros((8, 2))
+    params = net.init(jax.random.PRNGKey(0), s, g)['params']
+    grads = jax.grad(lambda p: fused.FrozenValue(net, 'interpret')(p, s, g).sum())(params)
+    assert max(float(jnp.abs(x).max()) for x in jax.tree.leaves(grads)) == 0.0
+    grads = jax.grad(lambda p: fused.FrozenValue(net, 'xla')(p, s, g).sum())(params)
+    assert max(float(jnp.abs(x).max()) for x in jax.tree.leaves(grads)) > 0.0
