@@ -18,7 +18,9 @@ ms busy per update. The update is memory-bound at about half the bandwidth, so c
 bytes cuts time. This is a proxy for comparing variants, not a timing: timings come from
 `bench_train.py` on a GPU.
 
---configs as bench_train.py: dtype:seeds[:compute][:flat][:dots].
+--configs as bench_train.py: dtype:seeds[:compute][:flat][:dots][:unfold|:fold|:foldout][:xla|:pallas]
+(`bench.common.train_config`). A CPU resolves frozen_kernel 'auto' to 'xla': name ':pallas' to
+count the fused frozen passes (10.31 GB per update -> 6.65 GB, session 13).
 
 `--program eval --budgets 4:8 4:3 4:3:unrolled` compiles `Trainer.evaluate` (one seed, 5
 tasks x 50 episodes) under each MJX solver budget (iterations:ls_iterations; `:unrolled`:
