@@ -79,8 +79,8 @@ class TrainConfig:
     one the actors' AWR weights read): 'xla', the flax modules; 'pallas', fused Pallas kernels,
     one per hidden layer, with the LayerNorms folded in (a GPU; `mjx_gcrl.fused`); 'interpret',
     the same kernels in Pallas' interpreter (any backend, slow: for tests); 'auto', 'pallas'
-    for bfloat16 on a single GPU (+18% seed-updates/s for 8 Pi-HIQL seeds on an H100), else
-    'xla'. The same function and parameters."""
+    for bfloat16 on a single NVIDIA GPU (compute capability 8.0 or more; +18% seed-updates/s
+    for 8 Pi-HIQL seeds on an H100), else 'xla'. The same function and parameters."""
     flat_optimizer: bool = False
     """Run Adam over all parameters raveled into one vector (one elementwise pass instead of
     one per parameter leaf); the same updates, a different optimiser-state layout."""
@@ -141,8 +141,22 @@ def check(cfg: TrainConfig) -> TrainConfig:
     return cfg
 
 
+def _triton_gpu() -> bool:
+    """An NVIDIA GPU of compute capability 8.0 or more (Triton's bfloat16 matmuls), the
+    kind the fused kernels were measured on."""
+    import jax
+    if jax.default_backend() != 'gpu':
+        return False
+    cc = getattr(jax.devices()[0], 'compute_capability', None)  # CUDA devices only, e.g. '9.0'
+    try:
+        return cc is not None and float(cc) >= 8.0
+    except ValueError:
+        return False
+
+
 def resolve_frozen_kernel(cfg: TrainConfig) -> str:
-    """TrainConfig.frozen_kernel with 'auto' decided: the fused kernels for bfloat16 on one GPU.
+    """TrainConfig.frozen_kernel with 'auto' decided: the fused kernels for bfloat16 on one
+    NVIDIA GPU of compute capability 8.0 or more.
 
     XLA's partitioner cannot split a Pallas call over a mesh (it would gather every seed onto
     every device), so 'pallas' is refused for a run over several devices."""
@@ -151,7 +165,7 @@ def resolve_frozen_kernel(cfg: TrainConfig) -> str:
     from mjx_gcrl import sharding
     devices = sharding.mesh_size(cfg.devices, cfg.seeds)
     if cfg.frozen_kernel == 'auto':
-        return 'pallas' if cfg.dtype == 'bfloat16' and jax.default_backend() == 'gpu' and devices == 1 else 'xla'
+        return 'pallas' if cfg.dtype == 'bfloat16' and _triton_gpu() and devices == 1 else 'xla'
     if cfg.frozen_kernel == 'pallas' and devices > 1:
         raise ValueError(f"frozen_kernel='pallas' runs on one device, and this run spreads its seeds over {devices}; "
                          "pass --devices 1, or --frozen-kernel xla (or auto, which picks xla here)")

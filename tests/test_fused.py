@@ -79,6 +79,11 @@ def test_auto_picks_the_kernels_for_bfloat16_on_a_gpu(monkeypatch):
     assert resolve_frozen_kernel(TrainConfig(dtype='bfloat16')) == 'xla'  # this CPU
     assert presets(TrainConfig(dtype='bfloat16'))[0].frozen_kernel == 'xla'
     monkeypatch.setattr(jax, 'default_backend', lambda: 'gpu')
+    monkeypatch.setattr(jax, 'devices', lambda: [type('Dev', (), {'compute_capability': '7.5'})()])
+    assert resolve_frozen_kernel(TrainConfig(dtype='bfloat16')) == 'xla'  # no bfloat16 Triton matmuls
+    monkeypatch.setattr(jax, 'devices', lambda: [type('Dev', (), {})()])  # not CUDA
+    assert resolve_frozen_kernel(TrainConfig(dtype='bfloat16')) == 'xla'
+    monkeypatch.setattr(jax, 'devices', lambda: [type('Dev', (), {'compute_capability': '9.0'})()])
     assert resolve_frozen_kernel(TrainConfig(dtype='bfloat16')) == 'pallas'
     assert presets(TrainConfig(dtype='bfloat16', agent='pi-gcivl'))[0].frozen_kernel == 'pallas'
     assert resolve_frozen_kernel(TrainConfig(dtype='float32')) == 'xla'
@@ -90,6 +95,7 @@ def test_pallas_is_refused_over_several_devices(monkeypatch):
     and an explicit 'pallas' is refused with the way out."""
     from mjx_gcrl.config import TrainConfig, resolve_frozen_kernel
     monkeypatch.setattr(jax, 'default_backend', lambda: 'gpu')
+    monkeypatch.setattr(jax, 'devices', lambda: [type('Dev', (), {'compute_capability': '9.0'})()] * 2)
     monkeypatch.setattr(jax, 'device_count', lambda: 2)
     assert resolve_frozen_kernel(TrainConfig(dtype='bfloat16', seeds=8)) == 'xla'
     assert resolve_frozen_kernel(TrainConfig(dtype='bfloat16', seeds=8, devices=1)) == 'pallas'
