@@ -112,8 +112,11 @@ class GCIVLAgent(flax.struct.PyTreeNode):
     def value_loss(self, batch, grad_params, v=None):
         """The IVL loss; `v`, when given, is V(s, g) of grad_params' value net, already computed."""
         target = self.params['target_value']
-        next_v_t = self.frozen(target, batch['next_observations'], batch['value_goals'])
-        v_t = self.frozen(target, batch['observations'], batch['value_goals'])
+        b = batch['observations'].shape[0]
+        # Both target-net passes as one batch of 2B (every sample is independent).
+        v_t_both = self.frozen(target, jnp.concatenate([batch['next_observations'], batch['observations']]),
+                               jnp.concatenate([batch['value_goals'], batch['value_goals']]))
+        next_v_t, v_t = v_t_both[:, :b], v_t_both[:, b:]
         if v is None:
             v = self._value(grad_params['value'], batch['observations'], batch['value_goals'])
         return ivl_value_loss(v, next_v_t, v_t, batch['rewards'], batch['masks'], self.config.discount,
@@ -121,8 +124,10 @@ class GCIVLAgent(flax.struct.PyTreeNode):
 
     def actor_loss(self, batch, grad_params):
         value, goals = self.params['value'], batch['actor_goals']
-        weights, adv = awr_weights(self.frozen(value, batch['observations'], goals),
-                                   self.frozen(value, batch['next_observations'], goals), self.config.alpha)
+        b = goals.shape[0]
+        v_both = self.frozen(value, jnp.concatenate([batch['observations'], batch['next_observations']]),
+                             jnp.concatenate([goals, goals]))
+        weights, adv = awr_weights(v_both[:, :b], v_both[:, b:], self.config.alpha)
         dist = self.nets.actor.apply({'params': grad_params['actor']},
                                      jnp.concatenate([batch['observations'], goals], -1))
         loss = awr_loss(weights, dist.log_prob(batch['actions']))
