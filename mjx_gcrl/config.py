@@ -156,7 +156,7 @@ def _triton_gpu() -> bool:
 
 def resolve_frozen_kernel(cfg: TrainConfig) -> str:
     """TrainConfig.frozen_kernel with 'auto' decided: the fused kernels for bfloat16 on one
-    NVIDIA GPU of compute capability 8.0 or more.
+    NVIDIA GPU of compute capability 8.0 or more, with hidden widths their tiles take.
 
     XLA's partitioner cannot split a Pallas call over a mesh (it would gather every seed onto
     every device), so 'pallas' is refused for a run over several devices."""
@@ -165,7 +165,9 @@ def resolve_frozen_kernel(cfg: TrainConfig) -> str:
     from mjx_gcrl import sharding
     devices = sharding.mesh_size(cfg.devices, cfg.seeds)
     if cfg.frozen_kernel == 'auto':
-        return 'pallas' if cfg.dtype == 'bfloat16' and _triton_gpu() and devices == 1 else 'xla'
+        from mjx_gcrl import fused
+        widths = fused.triton_widths(cfg.hidden_dims or (512,))  # None: the presets' 512s
+        return 'pallas' if cfg.dtype == 'bfloat16' and widths and _triton_gpu() and devices == 1 else 'xla'
     if cfg.frozen_kernel == 'pallas' and devices > 1:
         raise ValueError(f"frozen_kernel='pallas' runs on one device, and this run spreads its seeds over {devices}; "
                          "pass --devices 1, or --frozen-kernel xla (or auto, which picks xla here)")

@@ -292,15 +292,24 @@ FROZEN_KERNELS = ('xla', 'pallas', 'interpret')
 kernels (a GPU); 'interpret', the fused kernels in Pallas' interpreter (any backend: tests)."""
 
 
-def check_frozen_kernel(frozen_kernel: str, layer_norm: bool = True):
-    """Agent configs call this on construction: an unknown choice, or fused kernels for a value
-    net without LayerNorm (the kernels fold it), is refused before anything compiles."""
+def triton_widths(hidden_dims) -> bool:
+    """Hidden widths the Triton kernels take: powers of two, at least 16 (their tile shapes)."""
+    return all(w >= 16 and w & (w - 1) == 0 for w in hidden_dims)
+
+
+def check_frozen_kernel(frozen_kernel: str, layer_norm: bool = True, hidden_dims=()):
+    """Agent configs call this on construction: an unknown choice, fused kernels for a value
+    net without LayerNorm (the kernels fold it), or Triton kernels for hidden widths their
+    tiles cannot take, is refused before anything compiles."""
     if frozen_kernel not in FROZEN_KERNELS:
         raise ValueError(f'unknown frozen_kernel {frozen_kernel!r}; available: '
                          f'{", ".join(map(repr, FROZEN_KERNELS))}')
     if frozen_kernel != 'xla' and not layer_norm:
         raise ValueError(f"frozen_kernel={frozen_kernel!r} fuses the value net's LayerNorms; "
                          "it needs layer_norm=True (or frozen_kernel='xla')")
+    if frozen_kernel == 'pallas' and not triton_widths(hidden_dims):
+        raise ValueError(f"frozen_kernel='pallas' needs hidden widths that are powers of two >= 16 (the "
+                         f"kernels' tiles); got {tuple(hidden_dims)}: use frozen_kernel='xla'")
 
 
 class FrozenValue:
@@ -309,7 +318,7 @@ class FrozenValue:
     module's: values [H, N] and representations [N, rep_dim], float32."""
 
     def __init__(self, net, frozen_kernel: str = 'xla', kernel: KernelConfig | None = None):
-        check_frozen_kernel(frozen_kernel, net.layer_norm)
+        check_frozen_kernel(frozen_kernel, net.layer_norm, net.hidden_dims)
         self.net, self.mode, self.kernel = net, frozen_kernel, kernel or DEFAULT_KERNEL
 
     def _mlp(self, params, x):

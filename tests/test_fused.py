@@ -66,6 +66,9 @@ def test_frozen_kernel_refusals():
         fused.check_frozen_kernel('cuda')
     with pytest.raises(ValueError, match='needs layer_norm=True'):
         fused.FrozenValue(GCValue((32,), layer_norm=False), 'pallas')
+    with pytest.raises(ValueError, match=r'powers of two >= 16.*\(384, 384\)'):
+        fused.FrozenValue(GCValue((384, 384)), 'pallas')
+    fused.FrozenValue(GCValue((384, 384)), 'interpret')  # the interpreter takes any width
     net = MLP((32, 4), layer_norm=False)
     with pytest.raises(ValueError, match='LayerNorm after every hidden layer'):
         fused.fold_mlp(net.init(jax.random.PRNGKey(0), jnp.zeros((1, 2)))['params'], jnp.float32)
@@ -88,6 +91,8 @@ def test_auto_picks_the_kernels_for_bfloat16_on_a_gpu(monkeypatch):
     assert presets(TrainConfig(dtype='bfloat16', agent='pi-gcivl'))[0].frozen_kernel == 'pallas'
     assert resolve_frozen_kernel(TrainConfig(dtype='float32')) == 'xla'
     assert resolve_frozen_kernel(TrainConfig(dtype='bfloat16', frozen_kernel='xla')) == 'xla'
+    assert resolve_frozen_kernel(TrainConfig(dtype='bfloat16', hidden_dims=(256, 256))) == 'pallas'
+    assert resolve_frozen_kernel(TrainConfig(dtype='bfloat16', hidden_dims=(384, 384))) == 'xla'  # not a tile
 
 
 def test_pallas_is_refused_over_several_devices(monkeypatch):

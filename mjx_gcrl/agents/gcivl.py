@@ -62,7 +62,7 @@ class GCIVLConfig:
 
     def __post_init__(self):
         check_remat(self.remat, self.fold_norm)
-        fused.check_frozen_kernel(self.frozen_kernel, self.layer_norm)
+        fused.check_frozen_kernel(self.frozen_kernel, self.layer_norm, self.value_hidden_dims)
 
 
 class GCIVLNetworks(NamedTuple):

@@ -196,7 +196,7 @@ class HIQLConfig:
 
     def __post_init__(self):
         check_remat(self.remat, self.fold_norm)
-        fused.check_frozen_kernel(self.frozen_kernel, self.layer_norm)
+        fused.check_frozen_kernel(self.frozen_kernel, self.layer_norm, self.value_hidden_dims)
 
 
 class HIQLNetworks(NamedTuple):
