@@ -206,7 +206,8 @@ def _last_kernel(*refs, block_k, on_input, tanh):
 
 
 def _compiler_params(kc: KernelConfig):
-    return plgpu.CompilerParams(num_warps=kc.num_warps, num_stages=kc.num_stages)
+    params = getattr(plgpu, 'CompilerParams', None) or plgpu.TritonCompilerParams  # the name before jax 0.7
+    return params(num_warps=kc.num_warps, num_stages=kc.num_stages)
 
 
 def mlp_forward(params, x, dtype=jnp.bfloat16, kernel: KernelConfig = KernelConfig(), interpret: bool = False):
