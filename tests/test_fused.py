@@ -36,7 +36,8 @@ def test_fused_mlp_is_the_flax_mlp(hidden):
     flax_bf16 = MLP((*hidden, out), layer_norm=True, dtype=jnp.bfloat16).apply({'params': params}, x)
     err_flax = np.abs(flax_bf16.astype(jnp.float32) - want).max()
     assert 0 < err_kernel <= 1.5 * err_flax, (err_kernel, err_flax)
-    # a planted error: the LayerNorm shift not folded into the bias is seen
+    # the comparison can fail: a LayerNorm shift 0.5 off (what a shift left out of the folded
+    # bias would do) moves the output far beyond the tolerance
     bad = jax.tree.map(lambda v: v, params)
     bad['LayerNorm_0']['bias'] = bad['LayerNorm_0']['bias'] + 0.5
     assert np.abs(fused.mlp_forward(bad, x, jnp.float32, kc, interpret=True) - want).max() > 1e-2
