@@ -19,8 +19,9 @@ bytes cuts time. This is a proxy for comparing variants, not a timing: timings c
 `bench_train.py` on a GPU.
 
 --configs as bench_train.py: dtype:seeds[:compute][:flat][:dots][:unfold|:fold|:foldout][:xla|:pallas]
-(`bench.common.train_config`). A CPU resolves frozen_kernel 'auto' to 'xla': name ':pallas' to
-count the fused frozen passes (10.31 GB per update -> 6.65 GB, session 13).
+(`bench.common.train_config`). frozen_kernel 'auto' resolves as on the target GPU (the fused
+frozen passes for bfloat16); ':xla' counts XLA's passes instead (10.31 GB per update against
+6.65 GB, session 13).
 
 `--program eval --budgets 4:8 4:3 4:3:unrolled` compiles `Trainer.evaluate` (one seed, 5
 tasks x 50 episodes) under each MJX solver budget (iterations:ls_iterations; `:unrolled`:
@@ -181,6 +182,8 @@ def main():
     if jax.default_backend() != 'cpu':
         print(f'note: a {jax.default_backend()} device is attached; this still compiles for --target')
     mesh = gpu_mesh(a.target)
+    from mjx_gcrl import config
+    config._triton_gpu = lambda: True  # the program is compiled for --target's GPU, not this backend
     if a.program == 'eval':
         return eval_main(a, mesh)
     # the dataset's size changes no kernel of an update (sampling gathers B rows from it)

@@ -168,6 +168,10 @@ def resolve_frozen_kernel(cfg: TrainConfig) -> str:
         from mjx_gcrl import fused
         widths = fused.triton_widths(cfg.hidden_dims or (512,))  # None: the presets' 512s
         return 'pallas' if cfg.dtype == 'bfloat16' and widths and _triton_gpu() and devices == 1 else 'xla'
+    if cfg.frozen_kernel == 'pallas' and not _triton_gpu():
+        raise ValueError(f"frozen_kernel='pallas' runs Triton kernels on an NVIDIA GPU of compute capability 8.0 or "
+                         f"more; this run's backend is {jax.default_backend()}: pass --frozen-kernel auto, xla, or "
+                         "interpret (the same kernels in Pallas' interpreter, slow)")
     if cfg.frozen_kernel == 'pallas' and devices > 1:
         raise ValueError(f"frozen_kernel='pallas' runs on one device, and this run spreads its seeds over {devices}; "
                          "pass --devices 1, or --frozen-kernel xla (or auto, which picks xla here)")

@@ -81,6 +81,8 @@ def test_frozen_kernel_refusals():
 def test_auto_picks_the_kernels_for_bfloat16_on_a_gpu(monkeypatch):
     from mjx_gcrl.config import TrainConfig, presets, resolve_frozen_kernel
     assert resolve_frozen_kernel(TrainConfig(dtype='bfloat16')) == 'xla'  # this CPU
+    with pytest.raises(ValueError, match="NVIDIA GPU.*backend is cpu.*interpret"):
+        resolve_frozen_kernel(TrainConfig(dtype='bfloat16', frozen_kernel='pallas'))
     assert presets(TrainConfig(dtype='bfloat16'))[0].frozen_kernel == 'xla'
     monkeypatch.setattr(jax, 'default_backend', lambda: 'gpu')
     monkeypatch.setattr(jax, 'devices', lambda: [type('Dev', (), {'compute_capability': '7.5'})()])
