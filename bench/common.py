@@ -139,9 +139,9 @@ def op_scope(op_name):
 
 def train_config(base, spec: str):
     """base (a TrainConfig) with a --configs spec applied:
-    dtype:seeds[:compute][:flat][:dots][:unfold|:fold|:foldout][:xla|:pallas]
+    dtype:seeds[:compute][:flat][:dots][:unfold|:fold|:foldout][:xla|:pallas|:auto|:interpret]
     (norm_dtype 'compute', flat_optimizer, remat 'dots', fold_norm 'none', 'weights' or
-    'output', frozen_kernel 'xla', 'pallas' or 'auto'; a choice left out is TrainConfig's default)."""
+    'output', frozen_kernel; a choice left out is TrainConfig's default)."""
     import dataclasses
 
     from mjx_gcrl.config import TrainConfig
