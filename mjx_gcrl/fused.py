@@ -37,6 +37,8 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
+from mjx_gcrl.networks import GCValue, LengthNormalize, _out_dtype
+
 EPS = 1e-6  # networks.LayerNorm's and flax's LayerNorm epsilon
 _SQRT_2_OVER_PI = math.sqrt(2.0 / math.pi)
 
@@ -74,7 +76,8 @@ class KernelConfig:
         """'block_m:block_n:block_k:num_warps:num_stages[:norm[:tanh]]', e.g. '128:128:64:8:3:output:approx'."""
         parts = spec.split(':')
         if len(parts) not in (5, 6, 7):
-            raise ValueError(f'kernel tiles {spec!r}: expected block_m:block_n:block_k:num_warps:num_stages[:norm[:tanh]]')
+            raise ValueError(f'kernel tiles {spec!r}: expected '
+                             'block_m:block_n:block_k:num_warps:num_stages[:norm[:tanh]]')
         try:
             return cls(*map(int, parts[:5]), *parts[5:])
         except ValueError as e:
@@ -238,6 +241,13 @@ def mlp_forward(params, x, dtype=jnp.bfloat16, kernel: KernelConfig = KernelConf
     def row_sums_in(d):  # every column block of the previous layer, this program's rows
         return pl.BlockSpec((d // bn, bm), lambda i, j: (0, i))
 
+    def outputs(d, first):  # (the tile's output, its row sums of x and x^2): specs and shapes
+        specs = [first[0], row_sums_spec(d), row_sums_spec(d)]
+        return dict(out_specs=specs, out_shape=[first[1]] + [jax.ShapeDtypeStruct((d // bn, n_pad), f32)] * 2)
+
+    def activations(d):
+        return pl.BlockSpec((bm, bn), lambda i, j: (i, j)), jax.ShapeDtypeStruct((n_pad, d), dtype)
+
     def layer_specs(d_in):  # x, its row sums, W's column block, then the layer's vectors
         vec_in, vec_out = pl.BlockSpec((d_in,), lambda i, j: (0,)), pl.BlockSpec((bn,), lambda i, j: (j,))
         return ([pl.BlockSpec((bm, d_in), lambda i, j: (i, 0)), row_sums_in(d_in), row_sums_in(d_in),
@@ -250,19 +260,13 @@ def mlp_forward(params, x, dtype=jnp.bfloat16, kernel: KernelConfig = KernelConf
         functools.partial(_first_kernel, tanh=tanh), grid=grid,
         in_specs=[pl.BlockSpec((bm, k_pad), lambda i, j: (i, 0)), pl.BlockSpec((k_pad, bn), lambda i, j: (0, j)),
                   pl.BlockSpec((bn,), lambda i, j: (j,))],
-        out_specs=[pl.BlockSpec((bm, bn), lambda i, j: (i, j)), row_sums_spec(d), row_sums_spec(d)],
-        out_shape=[jax.ShapeDtypeStruct((n_pad, d), dtype), jax.ShapeDtypeStruct((d // bn, n_pad), f32),
-                   jax.ShapeDtypeStruct((d // bn, n_pad), f32)],
-        name='fused_mlp_first')(x, w0, b0)
+        **outputs(d, activations(d)), name='fused_mlp_first')(x, w0, b0)
     for layer in later[:-2]:
         d_in, d = layer[0].shape
         h, s1, s2 = call(
             functools.partial(_hidden_kernel, block_k=bk, on_input=on_input, tanh=tanh), grid=(n_pad // bm, d // bn),
             in_specs=layer_specs(d_in),
-            out_specs=[pl.BlockSpec((bm, bn), lambda i, j: (i, j)), row_sums_spec(d), row_sums_spec(d)],
-            out_shape=[jax.ShapeDtypeStruct((n_pad, d), dtype), jax.ShapeDtypeStruct((d // bn, n_pad), f32),
-                       jax.ShapeDtypeStruct((d // bn, n_pad), f32)],
-            name='fused_mlp_hidden')(h, s1, s2, *layer)
+            **outputs(d, activations(d)), name='fused_mlp_hidden')(h, s1, s2, *layer)
     wo, co, bo = later[-1]
     out = wo.shape[1]
     if len(later) == 1:  # one hidden layer: the output layer reads the first kernel's output
@@ -276,9 +280,8 @@ def mlp_forward(params, x, dtype=jnp.bfloat16, kernel: KernelConfig = KernelConf
     p, s1, s2 = call(
         functools.partial(_last_kernel, block_k=bk, on_input=on_input, tanh=tanh), grid=(n_pad // bm, d // bn),
         in_specs=layer_specs(d_in) + [pl.BlockSpec((bn, o_pad), lambda i, j: (j, 0))],
-        out_specs=[pl.BlockSpec((None, bm, o_pad), lambda i, j: (j, i, 0)), row_sums_spec(d), row_sums_spec(d)],
-        out_shape=[jax.ShapeDtypeStruct((d // bn, n_pad, o_pad), f32), jax.ShapeDtypeStruct((d // bn, n_pad), f32),
-                   jax.ShapeDtypeStruct((d // bn, n_pad), f32)],
+        **outputs(d, (pl.BlockSpec((None, bm, o_pad), lambda i, j: (j, i, 0)),
+                      jax.ShapeDtypeStruct((d // bn, n_pad, o_pad), f32))),
         name='fused_mlp_last')(h, s1, s2, *layer, wo_p)
     mean, inv = _stats(jnp.sum(s1, 0)[:, None], jnp.sum(s2, 0)[:, None], d)
     y = inv * (jnp.sum(p, 0)[:, :out] - mean * co) + bo
@@ -327,19 +330,16 @@ class FrozenValue:
         return mlp_forward(params, x, self.net.dtype, self.kernel, interpret=self.mode == 'interpret')
 
     def rep(self, params, s, g):
-        from mjx_gcrl.networks import GCValue
         if self.mode == 'xla':
             return self.net.apply({'params': params}, s, g, method=GCValue.rep)
-        x = self._mlp(params['goal_rep']['MLP_0'], jnp.concatenate([s, g], axis=-1))
-        return x / jnp.linalg.norm(x, axis=-1, keepdims=True) * math.sqrt(x.shape[-1])
+        return LengthNormalize().apply({}, self._mlp(params['goal_rep']['MLP_0'], jnp.concatenate([s, g], axis=-1)))
 
     def from_rep(self, params, s, z):
-        from mjx_gcrl.networks import GCValue
         if self.mode == 'xla':
             return self.net.apply({'params': params}, s, z, method=GCValue.from_rep)
         x = jnp.concatenate([s, z.astype(s.dtype)], axis=-1)
         v = jax.vmap(self._mlp, in_axes=(0, None))(params['heads'], x)
-        return v[..., 0].astype(jnp.promote_types(self.net.dtype, jnp.float32))
+        return v[..., 0].astype(_out_dtype(self.net.dtype))
 
     def __call__(self, params, s, g):
         z = g if self.net.rep_dim is None else self.rep(params, s, g)
