@@ -60,10 +60,12 @@ class KernelConfig:
     into the weights and applied to the matmul's float32 output (W' and c prepared by XLA);
     'input', applied to each input tile inside the matmul's loop, before it is rounded to the
     compute dtype (flax's order; the weights are only cast)."""
-    tanh: str = 'exact'
-    """The GELU's tanh in the kernels: 'exact' (libdevice's tanhf, a few dozen instructions)
-    or 'approx' (the GPU's tanh.approx.f32 instruction, relative error about 2^-11, far
-    below the bfloat16 rounding of the result). Pallas' interpreter runs 'exact' either way."""
+    tanh: str = 'approx'
+    """The GELU's tanh in the kernels: 'approx' (the default: the GPU's tanh.approx.f32
+    instruction, relative error about 2^-11, far below the bfloat16 rounding of the result)
+    or 'exact' (libdevice's tanhf, a few dozen instructions). On an H200 'approx' made the
+    actors' frozen pass 8% faster and the 8-seed update 2.3% faster, with the same error
+    against float32 (docs/BENCHMARKS.md). Pallas' interpreter runs jnp.tanh either way."""
 
     def __post_init__(self):
         if self.norm not in ('output', 'input'):
