@@ -10,6 +10,7 @@
 #   bash bench/run_all.sh diag       # bar 3 under both solver loops; the training kernels mapped to the HLO; training under XLA flags (~8 min)
 #   bash bench/run_all.sh fused      # bar 2: the frozen passes as fused kernels, alone and in the update, then a profile (~8 min)
 #   bash bench/run_all.sh train      # bar 2: TRAIN_CONFIGS beside the host loop, then a kernel profile (PROFILE_OPTIONS, e.g. foldout; default: the default program) (~4 min)
+#   bash bench/run_all.sh flags      # bar 2 under XLA flags (FLAG_SETS), beside the default flags and the host loop (~5 min)
 #   bash bench/run_all.sh ant-train  # HIQL beside Pi-HIQL on antmaze-large-navigate (ENV=... for another), 4 seeds
 set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
@@ -94,6 +95,23 @@ if [ "${1:-}" = diag ]; then
     XLA_FLAGS=$flags run 75 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 0 \
         --configs bfloat16:8 --dataset-dir /tmp/ds --label="$flags"; fold
   done
+  exit
+fi
+if [ "${1:-}" = flags ]; then
+  # the default program (auto: the fused frozen passes for bfloat16) under each XLA_FLAGS set
+  # of FLAG_SETS (space-separated; ',' inside a set joins several flags), one table each,
+  # folded into tables.md (the device tool brings back 8 files at most)
+  fold() { for f in "$OUT"/*.md; do [ "$f" = "$OUT/tables.md" ] || { cat "$f"; echo; rm "$f"; } >> "$OUT/tables.md"; done
+           rm -f "$OUT"/*.json; }
+  timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
+  run 120 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 300 --configs bfloat16:8 \
+      --dataset-dir /tmp/ds --label 'default XLA flags'; fold
+  for set in ${FLAG_SETS:---xla_gpu_triton_gemm_any=true --xla_gpu_enable_triton_gemm=false --xla_gpu_enable_cublaslt=true}; do
+    XLA_FLAGS="${set//,/ }" run 75 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 0 \
+        --configs bfloat16:8 --dataset-dir /tmp/ds --label="${set//,/ }"; fold
+  done
+  XLA_FLAGS= run 75 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 0 --configs bfloat16:8 \
+      --dataset-dir /tmp/ds --label 'default XLA flags, again (the spread)'; fold
   exit
 fi
 if [ "${1:-}" = eval ]; then
