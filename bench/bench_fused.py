@@ -27,8 +27,8 @@ def main():
     p.add_argument('--dtype', default='bfloat16')
     p.add_argument('--tiles', nargs='+',
                    default=['128:128:64:8:3', '128:128:64:8:3:output:exact', '128:128:64:8:3:input',
-                            '64:128:64:4:3', '64:128:64:4:3:input', '128:128:128:8:3', '128:128:128:8:3:input', '128:128:64:8:4', '128:256:64:8:3',
-                            '128:256:64:8:3:input', '64:128:128:4:3:input'],
+                            '64:128:64:4:3', '64:128:64:4:3:input', '128:128:128:8:3', '128:128:128:8:3:input',
+                            '128:128:64:8:4', '128:256:64:8:3', '128:256:64:8:3:input', '64:128:128:4:3:input'],
                    help='block_m:block_n:block_k:num_warps:num_stages[:norm[:tanh]] of each fused variant '
                         '(fused.KernelConfig.parse)')
     p.add_argument('--interpret', action='store_true', help="the kernels in Pallas' interpreter (a CPU smoke run)")
