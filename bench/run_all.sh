@@ -15,6 +15,9 @@
 set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 OUT=${OUT:-bench/out}; mkdir -p "$OUT"; export OUT
+# the device tool brings back 8 files at most: `fold` moves each step's tables into tables.md as it ends
+fold() { for f in "$OUT"/*.md; do [ "$f" = "$OUT/tables.md" ] || { cat "$f"; echo; rm "$f"; } >> "$OUT/tables.md"; done
+         rm -f "$OUT"/*.json; }
 run() { local t=$1; shift; echo "+ $*"; timeout "$t" python3 "$@" 2>&1 | grep -v -i 'warp' | tee -a "$OUT/bench.log" | tail -12; }
 if [ "${1:-}" = protocol ]; then
   # one row per agent, written as each agent ends: PROTOCOL_AGENTS="pi-hiql" gives one a whole call
@@ -82,9 +85,6 @@ if [ "${1:-}" = train ]; then
   exit
 fi
 if [ "${1:-}" = diag ]; then
-  # the device tool brings back 8 files at most: fold each step's tables into tables.md as it ends
-  fold() { for f in "$OUT"/*.md; do [ "$f" = "$OUT/tables.md" ] || { cat "$f"; echo; rm "$f"; } >> "$OUT/tables.md"; done
-           rm -f "$OUT"/*.json; }
   # DIAG_EVAL=0 skips bar 3 (asked for alone first where machines are being taken back)
   [ "${DIAG_EVAL:-1}" = 0 ] || { run 200 bench/bench_eval.py --seeds 1 --variants trainer trainer-scan; fold; }
   timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
@@ -100,9 +100,7 @@ fi
 if [ "${1:-}" = flags ]; then
   # the default program (auto: the fused frozen passes for bfloat16) under each XLA_FLAGS set
   # of FLAG_SETS (space-separated; ',' inside a set joins several flags), one table each,
-  # folded into tables.md (the device tool brings back 8 files at most)
-  fold() { for f in "$OUT"/*.md; do [ "$f" = "$OUT/tables.md" ] || { cat "$f"; echo; rm "$f"; } >> "$OUT/tables.md"; done
-           rm -f "$OUT"/*.json; }
+  # folded into tables.md
   timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
   run 120 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 300 --configs bfloat16:8 \
       --dataset-dir /tmp/ds --label 'default XLA flags'; fold
