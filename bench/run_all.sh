@@ -11,7 +11,8 @@
 #   bash bench/run_all.sh fused      # bar 2: the frozen passes as fused kernels, alone and in the update, then a profile (~8 min)
 #   bash bench/run_all.sh train      # bar 2: TRAIN_CONFIGS beside the host loop, then a kernel profile (PROFILE_OPTIONS, e.g. foldout; default: the default program) (~4 min)
 #   bash bench/run_all.sh flags      # bar 2 under XLA flags (FLAG_SETS), beside the default flags and the host loop (~5 min)
-#   bash bench/run_all.sh ant-train  # HIQL beside Pi-HIQL on antmaze-large-navigate (ENV=... for another), 4 seeds
+#   bash bench/run_all.sh ant-train  # HIQL beside Pi-HIQL on antmaze-large-navigate (ENV=... for another maze, e.g.
+#                                    # pointmaze-medium-navigate; DTYPE, BUDGET), 4 seeds, equal updates in a time budget
 set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 OUT=${OUT:-bench/out}; mkdir -p "$OUT"; export OUT
@@ -119,7 +120,8 @@ fi
 if [ "${1:-}" = ant-train ]; then
   # collection ~70 s, the two training compiles in parallel ~30 s, one joint evaluation (its
   # compile hidden behind training) ~60 s: the rest of the call trains
-  run 570 bench/antmaze_train.py --env "${ENV:-antmaze-large-navigate}" --seeds 4 --time-budget-s "${BUDGET:-300}"
+  run 570 bench/antmaze_train.py --env "${ENV:-antmaze-large-navigate}" --seeds 4 --time-budget-s "${BUDGET:-300}" \
+      --dtype "${DTYPE:-float32}"
   exit
 fi
 run 120 bench/bench_collect.py --walls local --repeats 1 --ogbench-steps 5000
