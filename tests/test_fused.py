@@ -78,6 +78,19 @@ def test_frozen_kernel_refusals():
         fused.mlp_forward(params, jnp.zeros((4, 2)), jnp.float32, fused.KernelConfig(block_n=32), interpret=True)
 
 
+def test_kernel_specs_parse_and_refuse():
+    """`--fused-tiles` specs: the GELU's tanh.approx unless ':exact' is asked for; malformed
+    specs are refused with the expected form."""
+    assert fused.KernelConfig.parse('64:128:32:4:2') == fused.KernelConfig(64, 128, 32, 4, 2, 'output', 'approx')
+    assert fused.KernelConfig.parse('128:128:64:8:3') == fused.DEFAULT_KERNEL
+    assert fused.KernelConfig.parse('128:128:64:8:3:input:exact').tanh == 'exact'
+    for bad, why in [('128:128', 'expected block_m:block_n'), ('a:128:64:8:3', 'kernel tiles'),
+                     ('128:128:64:8:3:diag', "norm must be 'output' or 'input'"),
+                     ('128:128:64:8:3:output:fast', "tanh must be 'exact' or 'approx'")]:
+        with pytest.raises(ValueError, match=why):
+            fused.KernelConfig.parse(bad)
+
+
 def test_auto_picks_the_kernels_for_bfloat16_on_a_gpu(monkeypatch):
     from mjx_gcrl.config import TrainConfig, presets, resolve_frozen_kernel
     assert resolve_frozen_kernel(TrainConfig(dtype='bfloat16')) == 'xla'  # this CPU
