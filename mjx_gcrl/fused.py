@@ -215,10 +215,12 @@ def _compiler_params(kc: KernelConfig):
     return params(num_warps=kc.num_warps, num_stages=kc.num_stages)
 
 
-def mlp_forward(params, x, dtype=jnp.bfloat16, kernel: KernelConfig = KernelConfig(), interpret: bool = False):
+def mlp_forward(params, x, dtype=jnp.bfloat16, kernel: KernelConfig | None = None, interpret: bool = False):
     """MLP(layer_norm=True)(x) of an `networks.MLP`'s parameters for x [N, K], as fused kernels:
-    float32 [N, out]. Vmappable (over parameters and inputs). `interpret`: Pallas' interpreter
-    (any backend, slow), which the CPU tests use."""
+    float32 [N, out]. Vmappable (over parameters and inputs). `kernel`: the tiles (None:
+    `DEFAULT_KERNEL`). `interpret`: Pallas' interpreter (any backend, slow), which the CPU
+    tests use."""
+    kernel = kernel or DEFAULT_KERNEL
     on_input = kernel.norm == 'input'
     tanh = plgpu.approx_tanh if kernel.tanh == 'approx' and not interpret else jnp.tanh
     (w0, b0), later = fold_mlp(params, dtype, kernel.norm)
@@ -237,14 +239,14 @@ def mlp_forward(params, x, dtype=jnp.bfloat16, kernel: KernelConfig = KernelConf
                              interpret=interpret)
     f32 = jnp.float32
 
-    def row_sums_spec(d):  # [d / bn, N]: this program's column block and rows
+    def row_sums_spec():  # [d / bn, N]: this program's column block and rows
         return pl.BlockSpec((None, bm), lambda i, j: (j, i))
 
     def row_sums_in(d):  # every column block of the previous layer, this program's rows
         return pl.BlockSpec((d // bn, bm), lambda i, j: (0, i))
 
     def outputs(d, first):  # (the tile's output, its row sums of x and x^2): specs and shapes
-        specs = [first[0], row_sums_spec(d), row_sums_spec(d)]
+        specs = [first[0], row_sums_spec(), row_sums_spec()]
         return dict(out_specs=specs, out_shape=[first[1]] + [jax.ShapeDtypeStruct((d // bn, n_pad), f32)] * 2)
 
     def activations(d):
