@@ -149,7 +149,8 @@ class GCIVLAgent(flax.struct.PyTreeNode):
         grads, info = loss_grad(self.config, lambda p: self.total_loss(batch, p, key), params)
         updates, opt_state = optimizer(self.config).update(grads, self.opt_state, params)
         params = optax.apply_updates(params, updates)
-        target = polyak(params['value'], self.params['target_value'], self.config.tau)
+        # The target moves towards the online net of before this update (OGBench's order).
+        target = polyak(self.params['value'], self.params['target_value'], self.config.tau)
         info['grad_norm'] = optax.tree.norm(grads)
         return self.replace(params={**params, 'target_value': target}, opt_state=opt_state, rng=rng), info
 

@@ -214,7 +214,8 @@ def build_networks(cfg: HIQLConfig, act_dim: int) -> HIQLNetworks:
 
 
 class HIQLAgent(flax.struct.PyTreeNode):
-    """params: {'value', 'target_value', 'low_actor', 'high_actor'}; phi lives in 'value'."""
+    """params: {'value', 'target_value', 'low_actor', 'high_actor'}; phi lives in 'value' and
+    'target_value' holds only the target heads (`target_params`)."""
 
     params: dict
     opt_state: Any
@@ -234,7 +235,9 @@ class HIQLAgent(flax.struct.PyTreeNode):
         value = jax.jit(nets.value.init)(k_value, s, s)['params']
         low = jax.jit(nets.low_actor.init)(k_low, jnp.zeros((1, obs_dim + cfg.rep_dim)))['params']
         high = jax.jit(nets.high_actor.init)(k_high, jnp.zeros((1, 2 * obs_dim)))['params']
-        params = {'value': value, 'target_value': value, 'low_actor': low, 'high_actor': high}
+        # The target net is the target heads reading the online phi (phi is one module, as in
+        # OGBench's HIQL): only the heads have a slow copy.
+        params = {'value': value, 'target_value': {'heads': value['heads']}, 'low_actor': low, 'high_actor': high}
         opt_state = optimizer(cfg).init(trainable(params))
         return cls(params=params, opt_state=opt_state, rng=k_rng, geometry=geometry, config=cfg, nets=nets)
 
@@ -249,9 +252,15 @@ class HIQLAgent(flax.struct.PyTreeNode):
         """The value net for passes no gradient goes through (`config.frozen_kernel`)."""
         return fused.FrozenValue(self.nets.value, self.config.frozen_kernel)
 
+    @property
+    def target_params(self):
+        """The target value net's parameters: the online phi (no gradient reaches it here: these
+        are the parameters before the update) under the slow target heads."""
+        return {**self.params['value'], 'heads': self.params['target_value']['heads']}
+
     def value_loss(self, batch, grad_params, v=None):
         """The IVL loss; `v`, when given, is V(s, g) of grad_params' value net, already computed."""
-        target = self.params['target_value']
+        target = self.target_params
         b = batch['observations'].shape[0]
         # Both target-net passes as one batch of 2B (every sample is independent).
         v_t_both = self.frozen(target, jnp.concatenate([batch['next_observations'], batch['observations']]),
@@ -320,7 +329,9 @@ class HIQLAgent(flax.struct.PyTreeNode):
         grads, info = loss_grad(self.config, lambda p: self.total_loss(batch, p, key), params)
         updates, opt_state = optimizer(self.config).update(grads, self.opt_state, params)
         params = optax.apply_updates(params, updates)
-        target = polyak(params['value'], self.params['target_value'], self.config.tau)
+        # The target heads move towards the online heads of before this update (OGBench's order).
+        target = {'heads': polyak(self.params['value']['heads'], self.params['target_value']['heads'],
+                                  self.config.tau)}
         info['grad_norm'] = optax.tree.norm(grads)
         return self.replace(params={**params, 'target_value': target}, opt_state=opt_state, rng=rng), info
 
