@@ -37,7 +37,8 @@ class EikonalConfig:
     speed: str = 'constant'
     """Speed profile S(s): 'constant' (S = 1), 'linear' or 'exponential' in the wall distance."""
     s_min: float = 0.1
-    """Floor of the exponential profile, and the speed inside walls for the obstacle term."""
+    """Floor of the exponential profile, and the speed inside walls for the obstacle term
+    (with the linear profile the speed inside walls is its own floor, d_min / d_max)."""
     obstacle: bool = False
     """Add the residual at points sampled inside wall cells (2-d point maze only)."""
     obstacle_weight: float = 1.0
@@ -45,7 +46,8 @@ class EikonalConfig:
     num_obstacle_points: Optional[int] = None
     """Wall points per update; None = the batch size."""
     variant: str = 'eikonal'
-    """'eikonal': |grad_s d|; 'hjb': the derivative along the data, grad_s V . (s' - s)."""
+    """'eikonal': |grad_s d|; 'hjb': the derivative along the data, grad_s d . (s' - s), as the
+    paper's code computes it (`hjb_residual`)."""
 
     def __post_init__(self):
         if self.speed not in SPEEDS:
@@ -144,6 +146,14 @@ def speed(cfg: EikonalConfig, geometry: Optional[SpeedGeometry], observations):
     return jnp.clip(cfg.s_min + (1 - cfg.s_min) * jnp.exp(-(d_max - d_obs) / span), cfg.s_min, 1.0)
 
 
+def wall_speed(cfg: EikonalConfig, geometry: Optional[SpeedGeometry]):
+    """The speed the obstacle term asks for inside walls: the profile's floor, d_min / d_max
+    for the linear profile and s_min otherwise (the paper's code)."""
+    if cfg.speed == 'linear':
+        return geometry.d_min / geometry.d_max
+    return jnp.float32(cfg.s_min)
+
+
 def _safe_norm(x):
     # Exact norm whose gradient is 0 (not NaN) at x = 0.
     sq = jnp.sum(x * x, axis=-1)
@@ -182,15 +192,18 @@ def eikonal_residual(value_fn, params, observations, goals, speeds, grads=None, 
 
 
 def hjb_residual(value_fn, params, observations, goals, next_observations, speeds, dv=None):
-    """Residual S grad_s V . (s' - s) - 1 ([H, B]).
+    """Residual S grad_s d . (s' - s) - 1 with d = -V ([H, B]), and grad_s d . (s' - s).
 
-    Sign: with reward -1 per step, V(s') - V(s) = 1 along a step towards the goal, so the
-    first-order condition is grad_s V . (s' - s) = 1, i.e. -grad_s d . (s' - s) = 1 with
-    d = -V. (Writing +grad_s d . (s' - s) would ask the travel time to grow along the data.)
+    This is what the Eikonal paper's released code computes for its projected variant
+    (`projection=True`): the travel time's derivative along the data step, pushed to 1/S.
+    Along a step towards the goal the travel time falls (V(s') - V(s) = 1 for reward -1), so
+    this asks the value to fall along the data; it is kept as published, as the baseline
+    the paper compares against. `dv`, when given, is grad_s V . (s' - s) already computed.
     """
     if dv is None:
         dv = directional_derivatives(value_fn, params, observations, goals, next_observations - observations)
-    return speeds * dv - 1.0, dv
+    dd = -dv
+    return speeds * dd - 1.0, dd
 
 
 def sample_wall_points(key, geometry: SpeedGeometry, num: int):
@@ -223,7 +236,7 @@ def eikonal_loss(value_fn: Callable, params, batch, cfg: EikonalConfig,
         info = {'grad_norm_mean': grad_norm.mean()}
     else:
         res, dv = hjb_residual(value_fn, params, obs, goals, batch['next_observations'], s, dv=derivative)
-        info = {'directional_mean': dv.mean()}
+        info = {'directional_mean': dv.mean()}  # grad_s d . (s' - s)
     data_loss = jnp.sum(jnp.mean(res * res, axis=-1))
     info.update(data_loss=data_loss, residual_mean=res.mean(), residual_abs_mean=jnp.abs(res).mean(),
                 speed_mean=s.mean())
@@ -235,7 +248,7 @@ def eikonal_loss(value_fn: Callable, params, batch, cfg: EikonalConfig,
         pts = sample_wall_points(key, geometry, num).astype(obs.dtype)
         wall_goals = goals[jnp.arange(num) % goals.shape[0]]
         # Obstacles use the |grad d| form in both variants: there is no data direction inside a wall.
-        res_o, norm_o = eikonal_residual(value_fn, params, pts, wall_goals, jnp.full((num,), cfg.s_min),
+        res_o, norm_o = eikonal_residual(value_fn, params, pts, wall_goals, jnp.full((num,), wall_speed(cfg, geometry)),
                                          gradients_fn=gradients_fn)
         obstacle_loss = jnp.sum(jnp.mean(res_o * res_o, axis=-1))
         total = total + cfg.obstacle_weight * obstacle_loss

@@ -146,10 +146,16 @@ def test_pi_hiql_update_under_jit():
     for name in ('value', 'low_actor', 'high_actor'):
         diffs = jax.tree_util.tree_map(lambda a, b: np.abs(a - b).max(), old[name], cur[name])
         assert max(jax.tree_util.tree_leaves(diffs)) > 0, name
-    # Target starts as a copy and moves by tau towards the freshly updated value net.
-    jax.tree_util.tree_map(lambda o, v, t: np.testing.assert_allclose(t, o + 0.005 * (v - o), rtol=1e-6, atol=1e-7),
-                           old['target_value'], cur['value'], cur['target_value'])
     assert not np.array_equal(agent.rng, new.rng)
+    # The target net is the target heads under the online phi: only the heads have a copy,
+    # and it moves by tau towards the online heads of before the update (OGBench's order).
+    assert set(cur['target_value']) == {'heads'}
+    jax.tree_util.tree_map(np.testing.assert_array_equal, new.target_params['goal_rep'], cur['value']['goal_rep'])
+    newer = jax.device_get(update(new, make_batch(jax.random.PRNGKey(2)))[0].params)
+    moved = jax.tree_util.tree_map(lambda o, t: np.abs(o - t).max(), cur['value']['heads'], cur['target_value']['heads'])
+    assert min(jax.tree_util.tree_leaves(moved)) > 0  # online and target differ: the next check can fail
+    jax.tree_util.tree_map(lambda o, t, n: np.testing.assert_allclose(n, t + 0.005 * (o - t), rtol=1e-6, atol=1e-8),
+                           cur['value']['heads'], cur['target_value']['heads'], newer['target_value']['heads'])
 
 
 def test_vmapped_seeds_equal_separate_updates():
@@ -213,9 +219,13 @@ def test_gcivl_update_under_jit():
     new, info = jax.device_get(jax.jit(lambda a, b: a.update(b))(agent, make_batch(jax.random.PRNGKey(5))))
     _assert_finite(info)
     assert 'eikonal/loss' not in info and {'value/loss', 'actor/loss'} <= set(info)
-    old = jax.device_get(agent.params)
-    jax.tree_util.tree_map(lambda o, v, t: np.testing.assert_allclose(t, o + 0.005 * (v - o), rtol=1e-6, atol=1e-7),
-                           old['target_value'], new.params['value'], new.params['target_value'])
+    # The target moves by tau towards the online net of before the update (OGBench's order).
+    cur = new.params
+    newer = jax.device_get(jax.jit(lambda a, b: a.update(b))(new, make_batch(jax.random.PRNGKey(6)))[0].params)
+    moved = jax.tree_util.tree_map(lambda o, t: np.abs(o - t).max(), cur['value'], cur['target_value'])
+    assert min(jax.tree_util.tree_leaves(moved)) > 0
+    jax.tree_util.tree_map(lambda o, t, n: np.testing.assert_allclose(n, t + 0.005 * (o - t), rtol=1e-6, atol=1e-8),
+                           cur['value'], cur['target_value'], newer['target_value'])
 
 
 def test_sample_actions():

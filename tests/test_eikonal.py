@@ -172,6 +172,11 @@ def test_obstacle_term(maze_geometry):
     data, obstacle = 2 * (2 - 1) ** 2, 2 * (0.1 * 2 - 1) ** 2
     np.testing.assert_allclose(info['obstacle_loss'], obstacle, rtol=1e-5)
     np.testing.assert_allclose(loss, 2.0 * (data + 0.5 * obstacle), rtol=1e-5)
+    # With the linear profile the speed inside walls is its floor d_min / d_max = 0.25
+    # (the paper's code), not s_min.
+    cfg = EikonalConfig(weight=1.0, speed='linear', obstacle=True, num_obstacle_points=64)
+    _, info = eikonal_loss(_cone, {'c': jnp.array([2.0, 2.0])}, batch, cfg, geo, jax.random.PRNGKey(9))
+    np.testing.assert_allclose(info['obstacle_loss'], 2 * (0.25 * 2 - 1) ** 2, rtol=1e-5)
 
 
 def test_validate_rejects_impossible_configs(maze_geometry):
@@ -186,23 +191,29 @@ def test_validate_rejects_impossible_configs(maze_geometry):
 
 
 def test_hjb_variant_sign_and_value():
-    # Stepping a distance 1 straight towards the goal under V = -||s - g||: grad V . (s' - s) = 1.
+    """The paper's code's projected residual: S grad_s d . (s' - s) - 1 with d = -V."""
+    # V = -c ||s - g||, so d = c ||s - g||: a step of 0.5 away from the goal gives
+    # grad_s d . (s' - s) = 0.5 c; towards it, -0.5 c.
     batch = _batch(jax.random.PRNGKey(10))
     s, g = batch['observations'], batch['value_goals']
     step = (g - s) / jnp.linalg.norm(g - s, axis=-1, keepdims=True)
-    batch = {**batch, 'next_observations': s + 0.5 * step}
     cfg = EikonalConfig(weight=1.0, variant='hjb')
-    loss, info = eikonal_loss(_cone, {'c': jnp.array([1.0, 2.0])}, batch, cfg)
-    # head 1: 1 * 0.5 - 1 = -0.5; head 2: 2 * 0.5 - 1 = 0.
+    c = {'c': jnp.array([1.0, 2.0])}
+    loss, info = eikonal_loss(_cone, c, {**batch, 'next_observations': s - 0.5 * step}, cfg)
+    # head 1: 0.5 - 1 = -0.5; head 2: 1 - 1 = 0.
     np.testing.assert_allclose(loss, 0.25, rtol=1e-5)
     np.testing.assert_allclose(info['directional_mean'], (0.5 + 1.0) / 2, rtol=1e-5)
+    loss, info = eikonal_loss(_cone, c, {**batch, 'next_observations': s + 0.5 * step}, cfg)
+    # head 1: -0.5 - 1; head 2: -1 - 1.
+    np.testing.assert_allclose(loss, 1.5 ** 2 + 2.0 ** 2, rtol=1e-5)
+    np.testing.assert_allclose(info['directional_mean'], -(0.5 + 1.0) / 2, rtol=1e-5)
 
     w = jnp.array([[1.0, 2.0], [0.0, -1.0]])
     linear = lambda p, s, g: p @ s.T
     u = jnp.array([0.3, 0.4])
-    batch = {**batch, 'next_observations': s + u}
-    loss, _ = eikonal_loss(linear, w, batch, cfg)
-    np.testing.assert_allclose(loss, (1.1 - 1) ** 2 + (-0.4 - 1) ** 2, rtol=1e-5)
+    loss, _ = eikonal_loss(linear, w, {**batch, 'next_observations': s + u}, cfg)
+    # grad_s d . u = -(w . u): -1.1 and 0.4.
+    np.testing.assert_allclose(loss, (-1.1 - 1) ** 2 + (0.4 - 1) ** 2, rtol=1e-5)
 
 
 def test_geometry_inside_jit_equals_the_eager_one():
