@@ -18,8 +18,9 @@ the next kernel forms mean and inv. The last hidden layer's kernel multiplies it
 the output layer's weights and writes only those partial products. Per MLP pass that is
 about 4 activation-sized transfers instead of about 15.
 
-The same function as `networks.MLP(layer_norm=True)` and the same parameters; the
-arithmetic differs only in rounding (the GEMM's float32 output is normalised before it is
+The same function as `networks.MLP(layer_norm=True)` and the same parameters, with the same
+float32 ends (the first layer's input and weights, the output layer's weights and
+accumulation); the arithmetic differs only in rounding (the GEMM's float32 output is normalised before it is
 rounded to the compute dtype). `mlp_reference` is the same computation in jax.numpy, which
 the tests check the kernels against (in Pallas' interpreter on a CPU) and against the
 flax modules. No derivative rules: `FrozenValue` stops gradients at the kernels' inputs,
@@ -108,11 +109,13 @@ def fold_mlp(params, dtype, norm: str = 'output'):
     ((W0, b0), [one tuple per later layer]). A later layer's tuple is (W', c, b'): the previous
     LayerNorm folded in, W' = scale[:, None] * W in `dtype`, c = 1^T W' of the rounded W',
     b' = shift @ W + b; with norm='input', a hidden layer's is (W in `dtype`, scale, shift, b)
-    instead (the output layer's stays folded). Vectors float32."""
+    instead (the output layer's stays folded). The MLP's ends, W0 and the output layer's W',
+    stay float32 (as `networks.MLP` keeps them); vectors float32."""
     n = sum(1 for k in params if k.startswith('Dense_'))
     if n < 2 or any(f'LayerNorm_{i}' not in params for i in range(n - 1)):
         raise ValueError(f'fold_mlp needs an MLP with LayerNorm after every hidden layer; got {sorted(params)}')
-    first = (params['Dense_0']['kernel'].astype(dtype), params['Dense_0']['bias'].astype(jnp.float32))
+    wide = _out_dtype(dtype)
+    first = (params['Dense_0']['kernel'].astype(wide), params['Dense_0']['bias'].astype(jnp.float32))
     later = []
     for i in range(1, n):
         ln, dense = params[f'LayerNorm_{i - 1}'], params[f'Dense_{i}']
@@ -120,7 +123,7 @@ def fold_mlp(params, dtype, norm: str = 'output'):
         if norm == 'input' and i + 1 < n:
             later.append((w.astype(dtype), ln['scale'], ln['bias'], dense['bias']))
             continue
-        w_fold = (ln['scale'][:, None] * w).astype(dtype)
+        w_fold = (ln['scale'][:, None] * w).astype(wide if i + 1 == n else dtype)
         later.append((w_fold, jnp.sum(w_fold.astype(jnp.float32), axis=0),
                       ln['bias'] @ w + dense['bias']))
     return first, later
@@ -135,14 +138,16 @@ def _stats(s1, s2, d):
 def mlp_reference(params, x, dtype=jnp.bfloat16, norm: str = 'output'):
     """The fused passes' arithmetic in jax.numpy: MLP(layer_norm=True)(x) for x [N, K]."""
     (w0, b0), later = fold_mlp(params, dtype, norm)
-    f32 = jnp.float32
-    h = _gelu(jnp.dot(x.astype(dtype), w0, preferred_element_type=f32) + b0).astype(dtype)
+    f32, hi = jnp.float32, jax.lax.Precision.HIGHEST
+    h = _gelu(jnp.dot(x.astype(w0.dtype), w0, precision=hi) + b0).astype(dtype)
     for i, (w, u, v, *b) in enumerate(later):
         hf = h.astype(f32)
         mean, inv = _stats(jnp.sum(hf, -1, keepdims=True), jnp.sum(hf * hf, -1, keepdims=True), h.shape[-1])
         if b:  # norm='input': (W, scale, shift, b)
             a = ((hf - mean) * inv * u + v).astype(dtype)
             y = jnp.dot(a, w, preferred_element_type=f32) + b[0]
+        elif i + 1 == len(later):  # the output layer: float32 operands
+            y = inv * (jnp.dot(h.astype(w.dtype), w, precision=hi) - mean * u) + v
         else:
             y = inv * (jnp.dot(h, w, preferred_element_type=f32) - mean * u) + v
         h = y if i + 1 == len(later) else _gelu(y).astype(dtype)
@@ -205,8 +210,8 @@ def _last_kernel(*refs, block_k, on_input, tanh):
     ins, (p_ref, s1_ref, s2_ref) = refs[:-3], refs[-3:]
     x, t1, t2, w, u, v, *rest = ins
     b, wo = (rest[0], rest[1]) if on_input else (None, rest[0])
-    h = _hidden_tile(x, t1, t2, w, u, v, b, block_k=block_k, tanh=tanh).astype(wo.dtype)
-    p_ref[...] = _dot(h, wo[...])
+    h = _hidden_tile(x, t1, t2, w, u, v, b, block_k=block_k, tanh=tanh).astype(x.dtype)
+    p_ref[...] = _dot(h.astype(wo.dtype), wo[...])  # the output layer in float32
     _store_tile(h, None, s1_ref, s2_ref)
 
 
@@ -233,7 +238,7 @@ def mlp_forward(params, x, dtype=jnp.bfloat16, kernel: KernelConfig | None = Non
         raise ValueError(f'fused MLP: needs hidden widths a multiple of block_n={bn} and '
                          f'block_k={bk}; got hidden widths {hidden}')
     n_pad, k_pad = _pad_to(n, bm), _pad_to(k0, 16)
-    x = jnp.pad(x.astype(dtype), ((0, n_pad - n), (0, k_pad - k0)))
+    x = jnp.pad(x.astype(w0.dtype), ((0, n_pad - n), (0, k_pad - k0)))  # the input in float32
     w0 = jnp.pad(w0, ((0, k_pad - k0), (0, 0)))
     call = functools.partial(pl.pallas_call, compiler_params=None if interpret else _compiler_params(kernel),
                              interpret=interpret)
@@ -275,7 +280,7 @@ def mlp_forward(params, x, dtype=jnp.bfloat16, kernel: KernelConfig | None = Non
     out = wo.shape[1]
     if len(later) == 1:  # one hidden layer: the output layer reads the first kernel's output
         mean, inv = _stats(jnp.sum(s1, 0)[:, None], jnp.sum(s2, 0)[:, None], d)
-        return (inv * (jnp.dot(h, wo, preferred_element_type=f32) - mean * co) + bo)[:n]
+        return (inv * (jnp.dot(h.astype(wo.dtype), wo, precision=jax.lax.Precision.HIGHEST) - mean * co) + bo)[:n]
     # the last hidden layer with the output layer's partial products
     layer = later[-2]
     d_in, d = layer[0].shape

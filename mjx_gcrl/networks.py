@@ -1,8 +1,13 @@
 """Small generic flax modules shared by the agents (OGBench-style MLPs, ensembles, actors).
 
 Every module has a `dtype` field: the compute dtype of its matmuls and layer norms
-(e.g. bfloat16). Parameters always stay float32, and the scalar outputs that enter a
-loss (values, Gaussian means) come out in at least float32 (float64 under x64 tests).
+(e.g. bfloat16). Parameters always stay float32. An MLP's ends stay float32 whatever the
+compute dtype: the first layer reads the input in float32, and the output layer (an MLP
+without a final activation, or an actor's mean layer) accumulates and returns float32, both
+at full matmul precision. In bfloat16 a maze position of 20-40 would round to 0.125-0.25
+(the point moves at most 0.2 a step) and a value of 64-128 to 0.5, coarser than the one-step
+advantages AWR weighs; those two small matmuls cost little in float32. Only the hidden
+activations are rounded to `dtype`.
 """
 
 from __future__ import annotations
@@ -21,6 +26,10 @@ Dtype = Any
 def _out_dtype(dtype):
     # bfloat16 compute -> float32 outputs; float64 (tests under x64) stays float64.
     return jnp.promote_types(dtype, jnp.float32)
+
+
+END_PRECISION = jax.lax.Precision.HIGHEST
+"""The precision of an MLP's first and output layers (full float32: no TF32 on a GPU)."""
 
 
 def default_init(scale: float = 1.0):
@@ -96,6 +105,7 @@ class Dense(nn.Module):
 
     features: int
     dtype: Dtype = jnp.float32
+    precision: Any = None
 
     @nn.compact
     def __call__(self, x, pre=None):
@@ -107,7 +117,8 @@ class Dense(nn.Module):
             bias = bias + shift @ kernel
             kernel = scale[:, None] * kernel
         dt = self.dtype
-        y = jax.lax.dot_general(x.astype(dt), kernel.astype(dt), (((x.ndim - 1,), (0,)), ((), ())))
+        y = jax.lax.dot_general(x.astype(dt), kernel.astype(dt), (((x.ndim - 1,), (0,)), ((), ())),
+                                precision=self.precision)
         if stats:
             mean, inv = stats
             acc = jnp.promote_types(dt, jnp.float32)
@@ -117,6 +128,9 @@ class Dense(nn.Module):
 
 class MLP(nn.Module):
     """Dense -> GELU -> LayerNorm per hidden layer; `hidden_dims` includes the output size.
+
+    The first Dense reads the input in float32 and, without `activate_final`, the last one
+    returns float32 (module docstring); the hidden activations are in `dtype`.
 
     `norm_in_dtype`: the LayerNorm's elementwise arithmetic runs in `dtype` (`LayerNorm`
     above) instead of float32 (`flax.linen.LayerNorm`); the parameters are the same.
@@ -135,16 +149,18 @@ class MLP(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        x = x.astype(self.dtype)
         pre = None  # what a folded LayerNorm leaves to the next Dense: (scale, shift[, mean, inv])
         n = len(self.hidden_dims)
         for i, size in enumerate(self.hidden_dims):
+            end = i == 0 or (i + 1 == n and not self.activate_final)
+            dt, precision = (_out_dtype(self.dtype), END_PRECISION) if end else (self.dtype, None)
             if pre is None:
-                x = nn.Dense(size, kernel_init=default_init(), dtype=self.dtype, param_dtype=jnp.float32)(x)
+                x = nn.Dense(size, kernel_init=default_init(), dtype=dt, param_dtype=jnp.float32,
+                             precision=precision)(x)
             else:
-                x, pre = Dense(size, dtype=self.dtype)(x, pre), None
+                x, pre = Dense(size, dtype=dt, precision=precision)(x, pre), None
             if i + 1 < n or self.activate_final:
-                x = nn.gelu(x)
+                x = nn.gelu(x.astype(self.dtype))
                 if self.layer_norm and self.fold_norm != 'none' and i + 1 < n:
                     norm_dtype = self.dtype if self.norm_in_dtype else _out_dtype(self.dtype)
                     x, pre = LayerNorm(dtype=self.dtype, fold=self.fold_norm, norm_dtype=norm_dtype)(x)
@@ -293,6 +309,6 @@ class GCActor(nn.Module):
     def __call__(self, x):
         h = MLP(self.hidden_dims, activate_final=True, layer_norm=self.layer_norm, dtype=self.dtype,
                 norm_in_dtype=self.norm_in_dtype, fold_norm=self.fold_norm)(x)
-        mean = nn.Dense(self.action_dim, kernel_init=default_init(self.final_init_scale), dtype=self.dtype,
-                        param_dtype=jnp.float32)(h).astype(_out_dtype(self.dtype))
+        mean = nn.Dense(self.action_dim, kernel_init=default_init(self.final_init_scale),
+                        dtype=_out_dtype(self.dtype), param_dtype=jnp.float32, precision=END_PRECISION)(h)
         return Gaussian(mean=mean, log_std=jnp.zeros_like(mean))

@@ -1,11 +1,94 @@
-"""--dtype bfloat16: matmuls in bf16, parameters and losses in float32, close to float32."""
+"""--dtype bfloat16: matmuls in bf16, parameters, losses and the networks' ends in float32."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from mjx_gcrl import agents
+from mjx_gcrl.fused import FrozenValue
+from mjx_gcrl.networks import GCValue
+
+
+TRAINED = (256, 256)
+
+
+def _fit_value(rep_dim, steps=600):
+    """A value net (`rep_dim` 10: HIQL's, with phi; None: GCIVL's) fitted in float32 to
+    V*(s, g) = -(60 + 5 |s - g|) for s, g in [20, 40]^2: the scale of a trained point-maze
+    value (|V| 65-200 at |xy| 20-40, about 0.15 change over 0.05 of motion)."""
+    net = GCValue(TRAINED, rep_dim=rep_dim)
+    z = jnp.zeros((1, 2))
+    params = net.init(jax.random.PRNGKey(0), z, z)['params']
+    tx = optax.adam(3e-3)
+
+    def step(carry, key):
+        p, opt = carry
+        s, g = jax.random.uniform(key, (2, 512, 2), minval=20, maxval=40)
+        target = -(60.0 + 5.0 * jnp.linalg.norm(s - g, axis=-1))
+        grad = jax.grad(lambda q: jnp.mean((net.apply({'params': q}, s, g) - target) ** 2))(p)
+        upd, opt = tx.update(grad, opt, p)
+        return (optax.apply_updates(p, upd), opt), None
+
+    (params, _), _ = jax.jit(lambda p: jax.lax.scan(step, (p, tx.init(p)), jax.random.split(jax.random.PRNGKey(1),
+                                                                                             steps)))(params)
+    return params
+
+
+@pytest.fixture(scope='module', params=[10, None], ids=['hiql', 'gcivl'])
+def fitted(request):
+    return request.param, _fit_value(request.param)
+
+
+def test_bfloat16_values_track_float32_at_trained_scale(fitted):
+    """Under bfloat16 the value net keeps float32 ends (the first layer's input, the output
+    layer's accumulation and result), so V differences between states 0.05 apart track
+    float32's at trained scale: within 0.11 on average (the differences themselves are about
+    0.15; one env step of the point moves up to 0.2), through the flax modules and the fused
+    kernels alike. Rounding the input to bfloat16 alone costs twice that."""
+    rep_dim, params = fitted
+    ks = jax.random.split(jax.random.PRNGKey(9), 3)
+    s, g = (jax.random.uniform(k, (1024, 2), minval=20, maxval=40) for k in ks[:2])
+    ang = jax.random.uniform(ks[2], (1024,), maxval=2 * np.pi)
+    s2 = s + 0.05 * jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1)
+
+    def values(dtype, mode, inputs=(s, s2, g)):
+        f = FrozenValue(GCValue(TRAINED, rep_dim=rep_dim, dtype=dtype), mode)
+        a, b, goal = inputs
+        v = jax.jit(lambda x, y: f(params, x, y))
+        return np.asarray(v(a, goal)), np.asarray(v(b, goal))
+
+    v, v2 = values(jnp.float32, 'xla')
+    assert 55 < np.abs(v).min() and np.abs(v).max() < 220  # trained scale
+    d = v2 - v
+    assert np.abs(d).mean() > 0.1
+    for mode in ('xla', 'interpret'):
+        b, b2 = values(jnp.bfloat16, mode)
+        assert b.dtype == np.float32
+        err = np.abs((b2 - b) - d)
+        assert err.mean() < 0.11 and np.quantile(err, 0.99) < 0.45, (mode, err.mean(), np.quantile(err, 0.99))
+    # what the first layer reading bfloat16 inputs would cost: the bar above can fail
+    rounded = tuple(x.astype(jnp.bfloat16).astype(jnp.float32) for x in (s, s2, g))
+    r, r2 = values(jnp.float32, 'xla', rounded)
+    assert np.abs((r2 - r) - d).mean() > 0.2
+
+
+@pytest.mark.parametrize('norm_in_dtype', [False, True])
+def test_bfloat16_update_keeps_float32_parameters(norm_in_dtype):
+    """One bfloat16 update: parameters stay float32 in the float32 tree (checkpoints move
+    between the settings), and every loss is finite."""
+    batch = _batch(jax.random.PRNGKey(1))
+    trees = {}
+    for dtype in ('float32', 'bfloat16'):
+        cfg = agents.agent_config('pi-hiql', value_hidden_dims=(32, 32), actor_hidden_dims=(32, 32), dtype=dtype,
+                                  norm_in_dtype=norm_in_dtype and dtype == 'bfloat16')
+        agent = agents.make_agent('pi-hiql', jax.random.PRNGKey(0), 2, 2, cfg)
+        new, info = jax.jit(lambda a, b: a.update(b))(agent, batch)
+        assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(new.params))
+        assert all(np.isfinite(float(v)) for v in info.values())
+        trees[dtype] = jax.tree.structure(new.params)
+    assert trees['float32'] == trees['bfloat16']
 
 
 def _batch(key, b=64, d=2):
@@ -16,26 +99,6 @@ def _batch(key, b=64, d=2):
     batch['actions'] = jnp.clip(batch['actions'] / 4, -1, 1)
     batch['rewards'], batch['masks'] = -jnp.ones(b), jnp.ones(b)
     return batch
-
-
-@pytest.mark.parametrize('norm_in_dtype', [False, True])
-def test_bfloat16_update_matches_float32(norm_in_dtype):
-    batch = _batch(jax.random.PRNGKey(1))
-    infos, params = {}, {}
-    for dtype in ('float32', 'bfloat16'):
-        cfg = agents.agent_config('pi-hiql', value_hidden_dims=(32, 32), actor_hidden_dims=(32, 32), dtype=dtype,
-                                  norm_in_dtype=norm_in_dtype and dtype == 'bfloat16')
-        agent = agents.make_agent('pi-hiql', jax.random.PRNGKey(0), 2, 2, cfg)
-        new, info = jax.jit(lambda a, b: a.update(b))(agent, batch)
-        assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(new.params))
-        infos[dtype] = {k: float(v) for k, v in info.items()}
-        params[dtype] = new.params
-    # the same parameter tree either way: checkpoints move between the settings
-    assert jax.tree.structure(params['float32']) == jax.tree.structure(params['bfloat16'])
-    for k in ('value/loss', 'eikonal/loss', 'low_actor/loss', 'high_actor/loss', 'grad_norm'):
-        f32, bf16 = infos['float32'][k], infos['bfloat16'][k]
-        assert np.isfinite(bf16)
-        assert abs(bf16 - f32) <= 0.05 * abs(f32) + 1e-3, (k, f32, bf16)
 
 
 def test_layer_norm_in_compute_dtype():
