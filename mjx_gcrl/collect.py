@@ -111,7 +111,9 @@ def make_collect_episodes(env: MazeEnv, recipe: Recipe):
         def body(carry, k):
             state, goal_cell, direction = carry
             k_act, k_new, k_noise, k_dir = jax.random.split(k, 4)
-            xy = state.obs[:2]
+            # The oracle steers from the physical position, which differs from the observation
+            # right after a teleport's jump (OGBench's collector reads the env's xy too).
+            xy = state.data.qpos[:2]
             if recipe.kind == 'explore':
                 angle = jax.random.uniform(k_dir, (), minval=0.0, maxval=2 * jnp.pi)
                 fresh = jnp.stack([jnp.cos(angle), jnp.sin(angle)])

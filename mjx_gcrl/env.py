@@ -357,11 +357,16 @@ class MazeEnv:
         return self.reset_to(k3, init_xy, goal_xy)
 
     def step(self, state: State, action) -> State:
+        """OGBench's maze step: the physics, then success at the new position, then a
+        teleport's jump. As in OGBench, the observation returned is the one from before the
+        jump; the physical state (`data`) is already at the exit, and the next step starts
+        there."""
         key, k_tele = jax.random.split(state.key)
         data = self.physics(state.data, action)
-        success = jnp.linalg.norm(data.qpos[:2] - state.goal_xy) <= self.success_radius  # before teleport
+        obs = self.get_obs(data)
+        success = jnp.linalg.norm(data.qpos[:2] - state.goal_xy) <= self.success_radius
         data = self._teleport(data, k_tele)
-        return state.replace(data=data, obs=self.get_obs(data), key=key, t=state.t + 1, success=success,
+        return state.replace(data=data, obs=obs, key=key, t=state.t + 1, success=success,
                              done=state.done | success)
 
 

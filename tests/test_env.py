@@ -54,10 +54,56 @@ def test_reset_and_step_shapes_no_nan(scenarios):
 
 
 def test_teleport_moves_to_an_outbound_centre(scenarios):
+    """A step inside an inbound teleport returns the observation from before the jump
+    (OGBench's), and the next observation is at an outbound centre."""
     env, init, goal, (s0, s, (obs, success, qvel)) = scenarios
-    first = np.asarray(obs[0, 0])
+    np.testing.assert_allclose(obs[0, 0], init[0], atol=1e-4)
     outs = env.maze.ij_to_xy(env.maze.teleport_out)
-    assert np.min(np.linalg.norm(outs - first, axis=1)) < 1e-4
+    assert np.min(np.linalg.norm(outs - np.asarray(obs[0, 1]), axis=1)) < 1e-4
+
+
+def test_teleport_step_matches_ogbench():
+    """From the same states, the teleport maze's step against the ogbench env's own step():
+    the observation returned is the one before the jump and success is judged there, the
+    physical state is at an outbound centre, the next step starts from it, and a step that
+    ends just outside the trigger radius (1.5) does not jump. The exit is uniform over the
+    three outbound teleports."""
+    ref = _ogbench_env('teleport')
+    env = MazeEnv(EnvConfig(maze='teleport'))
+    m = env.maze
+    inbound = np.asarray(m.ij_to_xy(m.teleport_in[0]))   # (20, 12): a vertical corridor
+    outs = np.asarray(m.ij_to_xy(m.teleport_out))
+    down = np.array([0.0, -1.0], np.float32)
+    # Starts 1.65 above the inbound centre: one step down ends 1.45 from it (a jump); 1.75: 1.55 (none).
+    # The goal lies 0.45 below the end of the jumping step: reached before the jump, far from every exit.
+    cases = [(inbound + [0.0, 1.65], True), (inbound + [0.0, 1.75], False)]
+    step = jax.jit(env.step)
+    for start, jumps in cases:
+        goal = start + [0.0, -0.2 - 0.45]
+        ref.reset(seed=0)
+        ref.set_state(start, np.zeros(2))
+        ref.set_goal(goal_xy=goal)
+        ob, _, _, _, info = ref.step(down)
+        ref_xy = ref.get_xy().copy()
+        ob2, *_ = ref.step(down)
+
+        s = env.state_at(jax.random.PRNGKey(0), jnp.asarray(start, jnp.float32), jnp.zeros(2), jnp.asarray(goal, jnp.float32))
+        s1 = step(s, jnp.asarray(down))
+        s2 = step(s1, jnp.asarray(down))
+        np.testing.assert_allclose(s1.obs, ob, atol=1e-4)                 # the observation before the jump
+        np.testing.assert_allclose(ob, start - [0.0, 0.2], atol=1e-4)
+        assert bool(s1.success) and info['success'] == 1.0                 # judged before any jump
+        for xy, nxt in ((np.asarray(s1.data.qpos[:2]), np.asarray(s2.obs)), (ref_xy, ob2)):
+            if jumps:
+                assert np.min(np.linalg.norm(outs - xy, axis=1)) < 1e-5    # at an outbound centre
+                assert np.linalg.norm(nxt - xy) < 0.25                     # the next step starts there
+            else:
+                np.testing.assert_allclose(xy, start - [0.0, 0.2], atol=1e-4)
+    s = env.state_at(jax.random.PRNGKey(0), jnp.asarray(cases[0][0], jnp.float32), jnp.zeros(2), jnp.zeros(2))
+    exits = jax.jit(jax.vmap(lambda k: step(s.replace(key=k), jnp.asarray(down)).data.qpos[:2]))(
+        jax.random.split(jax.random.PRNGKey(1), 600))
+    which = np.argmin(np.linalg.norm(np.asarray(exits)[:, None] - outs[None], axis=-1), axis=1)
+    np.testing.assert_allclose(np.bincount(which, minlength=3) / 600, 1 / 3, atol=0.07)
 
 
 def test_walls_stop_the_point_and_free_motion_is_exact(scenarios):
