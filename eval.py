@@ -23,7 +23,7 @@ class EvalConfig:
     step: Optional[int] = None
     """Checkpoint step (default: the latest)."""
     ogbench: bool = False
-    """Evaluate seed 0's policy in the `ogbench` package's own CPU env instead of MJX."""
+    """Evaluate every seed's policy in the `ogbench` package's own CPU env instead of MJX."""
     value_maps: bool = False
     """Also draw seed 0's value function V(s, g) over the maze for each task's goal (point mazes;
     needs matplotlib: pip install -e ".[plots]") into the run directory."""

@@ -11,6 +11,8 @@
 #   bash bench/run_all.sh fused      # bar 2: the frozen passes as fused kernels, alone and in the update, then a profile (~8 min)
 #   bash bench/run_all.sh train      # bar 2: TRAIN_CONFIGS beside the host loop, then a kernel profile (PROFILE_OPTIONS, e.g. foldout; default: the default program) (~4 min)
 #   bash bench/run_all.sh flags      # bar 2 under XLA flags (FLAG_SETS), beside the default flags and the host loop (~5 min)
+#   bash bench/run_all.sh precision  # bfloat16's float32 ends: error at trained scale and updates/s, beside OLD's program (~7 min)
+#   bash bench/run_all.sh reference  # learning parity beside the reference implementations in REF (~8 min)
 #   bash bench/run_all.sh ant-train  # HIQL beside Pi-HIQL on antmaze-large-navigate (ENV=... for another maze, e.g.
 #                                    # pointmaze-medium-navigate; DTYPE, BUDGET), 4 seeds, equal updates in a time budget
 set -u
@@ -20,6 +22,41 @@ OUT=${OUT:-bench/out}; mkdir -p "$OUT"; export OUT
 fold() { for f in "$OUT"/*.md; do [ "$f" = "$OUT/tables.md" ] || { cat "$f"; echo; rm "$f"; } >> "$OUT/tables.md"; done
          rm -f "$OUT"/*.json; }
 run() { local t=$1; shift; echo "+ $*"; timeout "$t" python3 "$@" 2>&1 | grep -v -i 'warp' | tee -a "$OUT/bench.log" | tail -12; }
+if [ "${1:-}" = precision ]; then
+  # bfloat16 with float32 ends against the program before them (OLD: a directory holding that
+  # program's mjx_gcrl/ and bench/): the error at trained scale, then 8 bf16 Pi-HIQL seeds' updates/s,
+  # old and new interleaved twice (~7 min)
+  old=$(cd "${OLD:-.old}" && pwd); site=$PWD/.site; cp bench/bench_precision.py "$old/bench/"
+  nvidia-smi --query-gpu=name --format=csv,noheader
+  for tree in "$old" "$PWD"; do
+    tag=$([ "$tree" = "$PWD" ] && echo new || echo old)
+    (cd "$tree" && PYTHONPATH="$site:$tree" run 150 bench/bench_precision.py --label "$tag program" \
+        --out-name "precision_$tag.md"); fold
+  done
+  timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
+  for rep in 1 2; do for tree in "$old" "$PWD"; do
+    tag=$([ "$tree" = "$PWD" ] && echo new || echo old)
+    (cd "$tree" && PYTHONPATH="$site:$tree" run 110 bench/bench_train.py --agents pi-hiql --chunk 500 \
+        --host-updates 0 --configs bfloat16:8 --dataset-dir /tmp/ds --label "$tag program, run $rep" \
+        --out-name "train_${tag}_$rep.md"); fold
+  done; done
+  exit
+fi
+if [ "${1:-}" = reference ]; then
+  # learning parity: this project's agents beside the reference implementations (REF: a directory
+  # holding ogbench_impls/ and eik_hiql/ checkouts) on one 1M-transition dataset, one process per agent
+  ref=$(cd "${REF:-.ref}" && pwd)
+  python3 collect.py --dataset pointmaze-medium-navigate --out-dir /tmp/ds 2>&1 | grep -v -i warp | tail -2
+  for agent in ${REF_AGENTS:-pi-hiql hiql gcivl}; do
+    timeout 540 python3 bench/bench_reference.py --agents "$agent" --seeds "${REF_SEEDS:-8}" --steps 10000 \
+        --episodes 10 --hidden 256 256 --batch 256 --dataset-dir /tmp/ds --jobs "${REF_JOBS:-4}" \
+        --ogbench-impls "$ref/ogbench_impls" --eik-hiql "$ref/eik_hiql" --out "$OUT/reference_$agent.json" \
+        > "$OUT/reference_$agent.log" 2>&1 &
+  done
+  wait
+  grep -h -A6 "^## " "$OUT"/reference_*.log > "$OUT/tables.md"; rm -f "$OUT"/bench_reference.*
+  exit
+fi
 if [ "${1:-}" = protocol ]; then
   # one row per agent, written as each agent ends: PROTOCOL_AGENTS="pi-hiql" gives one a whole call
   run 580 bench/protocol.py --agents ${PROTOCOL_AGENTS:-pi-hiql hiql} --seeds "${PROTOCOL_SEEDS:-4}" \

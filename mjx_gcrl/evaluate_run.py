@@ -48,7 +48,6 @@ def evaluate_run(run_dir: str, eval_episodes: int | None = None, step: int | Non
                                  title=f'{cfg.env} {cfg.agent} task{t}, step {step}')
     if ogbench:
         ev = _ogbench_eval(cfg, tr, states)
-        cfg = dataclasses.replace(cfg, seeds=1)
     else:
         ev = sharding.to_host(tr.evaluate(states, eval_keys(keys, step + 1)))
     res = summarize(cfg, ev, step, tr.env.num_tasks)
@@ -57,31 +56,44 @@ def evaluate_run(run_dir: str, eval_episodes: int | None = None, step: int | Non
     return res
 
 
-def _ogbench_eval(cfg, tr, states):
-    """Seed 0's deterministic policy in OGBench's gymnasium env, stepped on the CPU."""
+def ogbench_env(env: str, episode_length: int):
+    """The `ogbench` package's gymnasium env of dataset `env` (e.g. pointmaze-medium-navigate)."""
     try:
         import gymnasium
         import ogbench  # noqa: F401  (registers the envs)
     except ImportError as e:
         raise ValueError('--ogbench needs the parity extra: pip install -e ".[parity]"') from e
-    body, maze, _ = config.parse_env_name(cfg.env)
+    body, maze, _ = config.parse_env_name(env)
     name = f'{body}maze-{maze}-v0'
     if name not in gymnasium.registry:
         raise ValueError(f'--ogbench: the ogbench package has no env {name} (the {maze!r} layout is ours only); '
                          'evaluate it in MJX instead')
-    env = gymnasium.make(name, max_episode_steps=tr.env.cfg.episode_length)
-    agent = jax.tree.map(lambda x: x[0], states.agent)
-    act = jax.jit(lambda o, g: agent.sample_actions(o, g, jax.random.PRNGKey(0), temperature=0.0))
-    per_task = np.zeros((1, tr.env.num_tasks))
-    for t in range(tr.env.num_tasks):
+    return gymnasium.make(name, max_episode_steps=episode_length)
+
+
+def ogbench_success(env, agent, num_tasks: int, episodes: int) -> np.ndarray:
+    """Per-task success [T] of one agent's deterministic policy in an `ogbench_env`, stepped on
+    the CPU: episode e of every task resets with seed e, and an episode counts as a success
+    when the env reports success at its last step (OGBench's evaluate)."""
+    act = jax.jit(lambda o, g: agent.sample_actions(o, g, None, temperature=0.0))
+    per_task = np.zeros(num_tasks)
+    for t in range(num_tasks):
         wins = 0
-        for ep in range(cfg.eval_episodes):
+        for ep in range(episodes):
             ob, info = env.reset(seed=ep, options=dict(task_id=t + 1))
-            goal, done = info['goal'], False
+            goal, done = info['goal'].astype(np.float32), False
             while not done:
-                a = np.clip(np.asarray(act(ob.astype(np.float32), goal.astype(np.float32))), -1, 1)
+                a = np.clip(np.asarray(act(ob.astype(np.float32), goal)), -1, 1)
                 ob, _, term, trunc, info = env.step(a)
                 done = term or trunc
             wins += info['success'] > 0
-        per_task[0, t] = wins / cfg.eval_episodes
+        per_task[t] = wins / episodes
+    return per_task
+
+
+def _ogbench_eval(cfg, tr, states):
+    """Every seed's deterministic policy in OGBench's gymnasium env."""
+    env = ogbench_env(cfg.env, tr.env.cfg.episode_length)
+    per_task = np.stack([ogbench_success(env, jax.tree.map(lambda x: x[i], states.agent), tr.env.num_tasks,
+                                         cfg.eval_episodes) for i in range(cfg.seeds)])
     return dict(per_task=per_task, success=per_task.mean(axis=1))
