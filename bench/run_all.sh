@@ -25,7 +25,7 @@ run() { local t=$1; shift; echo "+ $*"; timeout "$t" python3 "$@" 2>&1 | grep -v
 if [ "${1:-}" = precision ]; then
   # bfloat16 with float32 ends against the program before them (OLD: a directory holding that
   # program's mjx_gcrl/ and bench/): the error at trained scale, then 8 bf16 Pi-HIQL seeds' updates/s,
-  # old and new interleaved twice (~7 min)
+  # old, new (and its LayerNorm folds), old again (~8 min)
   old=$(cd "${OLD:-.old}" && pwd); site=$PWD/.site; cp bench/bench_precision.py "$old/bench/"
   nvidia-smi --query-gpu=name --format=csv,noheader
   for tree in "$old" "$PWD"; do
@@ -34,12 +34,14 @@ if [ "${1:-}" = precision ]; then
         --out-name "precision_$tag.md"); fold
   done
   timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
-  for rep in 1 2; do for tree in "$old" "$PWD"; do
+  # old, new (with its LayerNorm folds beside the default), old again (the spread)
+  for tree in "$old" "$PWD" "$old"; do
     tag=$([ "$tree" = "$PWD" ] && echo new || echo old)
-    (cd "$tree" && PYTHONPATH="$site:$tree" run 110 bench/bench_train.py --agents pi-hiql --chunk 500 \
-        --host-updates 0 --configs bfloat16:8 --dataset-dir /tmp/ds --label "$tag program, run $rep" \
-        --out-name "train_${tag}_$rep.md"); fold
-  done; done
+    configs=$([ "$tree" = "$PWD" ] && echo "bfloat16:8:unfold bfloat16:8 bfloat16:8:foldout" || echo bfloat16:8)
+    (cd "$tree" && PYTHONPATH="$site:$tree" run 200 bench/bench_train.py --agents pi-hiql --chunk 500 \
+        --host-updates 0 --configs $configs --dataset-dir /tmp/ds --label "$tag program" \
+        --out-name "train_$tag.md"); fold
+  done
   exit
 fi
 if [ "${1:-}" = reference ]; then
