@@ -38,7 +38,7 @@ if [ "${1:-}" = precision ]; then
   for tree in "$old" "$PWD" "$old"; do
     tag=$([ "$tree" = "$PWD" ] && echo new || echo old)
     configs=$([ "$tree" = "$PWD" ] && echo "bfloat16:8:unfold bfloat16:8 bfloat16:8:foldout" || echo bfloat16:8)
-    (cd "$tree" && PYTHONPATH="$site:$tree" run 200 bench/bench_train.py --agents pi-hiql --chunk 500 \
+    (cd "$tree" && PYTHONPATH="$site:$tree" run 260 bench/bench_train.py --agents pi-hiql --chunk 500 \
         --host-updates 0 --configs $configs --dataset-dir /tmp/ds --label "$tag program" \
         --out-name "train_$tag.md"); fold
   done
