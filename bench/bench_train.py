@@ -58,9 +58,8 @@ def main():
     p.add_argument('--dataset-dir', default='datasets')
     p.add_argument('--num-episodes', type=int, default=200)
     p.add_argument('--configs', nargs='+', default=['float32:1', 'float32:8', 'bfloat16:8'],
-                   help='dtype:seeds[:compute][:flat][:dots][:unfold|:fold|:foldout], e.g. bfloat16:8:compute '
-                        '(TrainConfig.norm_dtype compute; flat: TrainConfig.flat_optimizer; dots: TrainConfig.remat; '
-                        'unfold / fold / foldout: TrainConfig.fold_norm none / weights (default) / output; '
+                   help='dtype:seeds[:unfold|:fold|:foldout][:xla|:pallas|:auto], e.g. bfloat16:8:unfold '
+                        '(unfold / fold / foldout: TrainConfig.fold_norm none / weights (default) / output; '
                         'xla / pallas / auto: TrainConfig.frozen_kernel, default auto: pallas on a GPU in bfloat16)')
     p.add_argument('--fused-tiles', default=None,
                    help="the frozen passes' kernel tiles for :pallas configs (fused.KernelConfig.parse)")
@@ -111,13 +110,11 @@ def main():
                 jax.block_until_ready(st)
                 ups = a.chunk / (time.perf_counter() - t0)
                 rows.append([agent, f'scan x{a.chunk} (compile {comp:.0f} s)',
-                             dtype + (f' (LayerNorm in {dtype})' if cfg.norm_dtype == 'compute' else '')
-                             + (' (flat Adam)' if cfg.flat_optimizer else '')
-                             + f' (LayerNorm fold: {cfg.fold_norm})'
+                             dtype + f' (LayerNorm fold: {cfg.fold_norm})'
                              + (f' (frozen passes: pallas, {a.fused_tiles or "default tiles"})'
                                 if resolve_frozen_kernel(cfg) == 'pallas' else '')
-                             + (' (frozen passes: interpreted kernels)' if cfg.frozen_kernel == 'interpret' else '')
-                             + (f' (remat {cfg.remat})' if cfg.remat != 'none' else ''), s, f'{ups:,.0f}',
+                             + (' (frozen passes: interpreted kernels)' if cfg.frozen_kernel == 'interpret' else ''),
+                             s, f'{ups:,.0f}',
                              f'{ups * s:,.0f}', f'{ups * s / base:.1f}x' if base else '-',
                              # the same seeds and batches in every config: what it computes, side by side
                              f"{float(np.mean(m['value/loss'])):.4f}", f"{float(np.mean(m['total_loss'])):.4f}"])

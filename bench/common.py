@@ -139,21 +139,19 @@ def op_scope(op_name):
 
 def train_config(base, spec: str):
     """base (a TrainConfig) with a --configs spec applied:
-    dtype:seeds[:compute][:flat][:dots][:unfold|:fold|:foldout][:xla|:pallas|:auto|:interpret]
-    (norm_dtype 'compute', flat_optimizer, remat 'dots', fold_norm 'none', 'weights' or
-    'output', frozen_kernel; a choice left out is TrainConfig's default)."""
+    dtype:seeds[:unfold|:fold|:foldout][:xla|:pallas|:auto|:interpret]
+    (fold_norm 'none', 'weights' or 'output', frozen_kernel; a choice left out is
+    TrainConfig's default)."""
     import dataclasses
 
     from mjx_gcrl.config import TrainConfig
     dtype, seeds, *opts = spec.split(':')
     folds = {'unfold': 'none', 'fold': 'weights', 'foldout': 'output'}
     kernels = ('xla', 'pallas', 'auto', 'interpret')
-    if (set(opts) - {'compute', 'flat', 'dots', *folds, *kernels} or len(set(opts) & set(folds)) > 1
-            or len(set(opts) & set(kernels)) > 1):
-        raise SystemExit(f'--configs {spec}: options after dtype:seeds are compute, flat, dots, one of '
-                         'unfold, fold, foldout and one of xla, pallas, auto, interpret')
-    return dataclasses.replace(base, seeds=int(seeds), dtype=dtype, norm_dtype='compute' if 'compute' in opts else 'float32',
-                               flat_optimizer='flat' in opts, remat='dots' if 'dots' in opts else 'none',
+    if set(opts) - {*folds, *kernels} or len(set(opts) & set(folds)) > 1 or len(set(opts) & set(kernels)) > 1:
+        raise SystemExit(f'--configs {spec}: options after dtype:seeds are one of unfold, fold, foldout and one '
+                         'of xla, pallas, auto, interpret')
+    return dataclasses.replace(base, seeds=int(seeds), dtype=dtype,
                                fold_norm=next((folds[o] for o in opts if o in folds), TrainConfig.fold_norm),
                                frozen_kernel=next((o for o in opts if o in kernels), TrainConfig.frozen_kernel))
 

@@ -152,7 +152,7 @@ def main():
     p.add_argument('--seeds', type=int, default=8)
     p.add_argument('--dtype', default='bfloat16')
     p.add_argument('--chunk', type=int, default=100)
-    p.add_argument('--options', default='', help="bench_train's --configs options, e.g. 'fold' or 'fold:compute'")
+    p.add_argument('--options', default='', help="bench_train's --configs options, e.g. 'unfold' or 'foldout:xla'")
     p.add_argument('--batch-size', type=int, default=1024)
     p.add_argument('--num-episodes', type=int, default=100, help='episodes of the in-memory dataset')
     p.add_argument('--top', type=int, default=25)

@@ -71,7 +71,7 @@ def main(argv=None):
 
     from bench.common import table
     from mjx_gcrl import agents
-    from mjx_gcrl.agents.hiql import optimizer, trainable
+    from mjx_gcrl.agents.common import optimizer, trainable
 
     jax.config.update('jax_default_matmul_precision', 'highest')
     mod = importlib.import_module(f'agents.{args.agent}')

@@ -63,10 +63,6 @@ class TrainConfig:
     """Actor-goal mix (current, trajectory, random); preset 0 1 0, stitch 0 0.5 0.5, explore 0 0 1."""
     dtype: Literal['float32', 'bfloat16'] = 'float32'
     """Matmul compute dtype of the networks (parameters stay float32)."""
-    norm_dtype: Literal['float32', 'compute'] = 'float32'
-    """Dtype of the LayerNorms' elementwise arithmetic: float32 (flax's LayerNorm), or the
-    compute dtype (statistics still accumulated in float32; with bfloat16, the normalised
-    tensors and their gradients are bfloat16, not float32). Same parameters."""
     fold_norm: Literal['none', 'weights', 'output'] = 'weights'
     """Leave part of each LayerNorm's work to the Dense after it: 'weights' applies the
     LayerNorm's scale and shift to that Dense's weights instead of to the activations (their
@@ -81,14 +77,6 @@ class TrainConfig:
     the same kernels in Pallas' interpreter (any backend, slow: for tests); 'auto', 'pallas'
     for bfloat16 on a single NVIDIA GPU (compute capability 8.0 or more; +18% seed-updates/s
     for 8 Pi-HIQL seeds on an H100), else 'xla'. The same function and parameters."""
-    flat_optimizer: bool = False
-    """Run Adam over all parameters raveled into one vector (one elementwise pass instead of
-    one per parameter leaf); the same updates, a different optimiser-state layout."""
-    remat: Literal['none', 'dots'] = 'none'
-    """Rematerialisation in the update's backward pass: 'none' keeps every residual of the
-    forward pass; 'dots' keeps only matmul outputs and recomputes the elementwise work (GELU,
-    LayerNorm) in the backward pass. The same values; fewer stored activations (more seeds or
-    a larger batch fit in memory) for more arithmetic."""
     solver_loop: Literal['while', 'scan', 'auto'] = 'while'
     """How the MJX constraint solver iterates in evaluation and dataset generation:
     MJX's while loop, or a fixed-trip masked scan with the same results and no host round
@@ -190,9 +178,8 @@ def presets(cfg: TrainConfig):
     body, maze, kind = parse_env_name(cfg.env)
     is_hiql = cfg.agent.endswith('hiql')
     discount = cfg.discount or (0.995 if maze == 'giant' or body == 'humanoid' else 0.99)
-    over: dict = dict(discount=discount, dtype=cfg.dtype, norm_in_dtype=cfg.norm_dtype == 'compute',
-                      fold_norm=cfg.fold_norm, frozen_kernel=resolve_frozen_kernel(cfg),
-                      flat_optimizer=cfg.flat_optimizer, remat=cfg.remat)
+    over: dict = dict(discount=discount, dtype=cfg.dtype, fold_norm=cfg.fold_norm,
+                      frozen_kernel=resolve_frozen_kernel(cfg))
     if cfg.hidden_dims is not None:
         over.update(actor_hidden_dims=tuple(cfg.hidden_dims), value_hidden_dims=tuple(cfg.hidden_dims))
     if kind == 'explore' and is_hiql:

@@ -42,27 +42,25 @@ def ensemblize(cls, num: int, in_axes=None, out_axes=0):
                    in_axes=in_axes, out_axes=out_axes, axis_size=num)
 
 
+FOLD_NORMS = ('none', 'weights', 'output')
+"""How an MLP's LayerNorm shares its work with the Dense after it (`MLP.fold_norm`)."""
+
+
 class LayerNorm(nn.Module):
-    """LayerNorm whose elementwise arithmetic runs in the compute dtype.
+    """A LayerNorm that leaves part of its work to the Dense after it (`MLP.fold_norm`).
 
     The statistics are accumulated in float32 (mean and E[x^2] of the float32-cast input,
-    as flax's fast variance), then the normalisation, scale and bias run in `dtype`: in
-    bfloat16 the normalised tensors and their gradients are bfloat16, where flax's
-    LayerNorm computes them in float32 and doubles their bytes (the statistics' inputs and
-    their gradients stay float32). The same parameters ('scale', 'bias', float32) and, in
-    float32, the same function as `flax.linen.LayerNorm`.
-
-    `fold='weights'` returns (x_hat, (scale, bias)): the normalised input without the affine
-    step, which the next layer applies to its weights instead (`Dense(x_hat, pre=...)`);
-    `norm_dtype` is then the dtype of the normalisation's arithmetic (None: `dtype`).
+    as flax's fast variance). `fold='weights'` returns (x_hat, (scale, bias)): the
+    normalised input (normalised in float32, returned in `dtype`) without the affine step,
+    which the next layer applies to its weights instead (`Dense(x_hat, pre=...)`).
     `fold='output'` returns (x, (scale, bias, mean, inv)): the input itself, with the
     normalisation also left to the next layer, which applies it to its matmul's output.
+    The parameters are flax's LayerNorm's ('scale', 'bias', float32).
     """
 
     epsilon: float = 1e-6
     dtype: Dtype = jnp.float32
-    fold: str = 'none'
-    norm_dtype: Optional[Dtype] = None
+    fold: str = 'weights'
 
     @nn.compact
     def __call__(self, x):
@@ -74,16 +72,11 @@ class LayerNorm(nn.Module):
         mean = jnp.mean(xa, axis=-1, keepdims=True)
         var = jnp.maximum(jnp.mean(xa * xa, axis=-1, keepdims=True) - mean * mean, 0.0)
         inv = jax.lax.rsqrt(var + self.epsilon)
-        dt = self.dtype
         if self.fold == 'output':
-            return x.astype(dt), (scale, bias, mean, inv)
+            return x.astype(self.dtype), (scale, bias, mean, inv)
         if self.fold == 'weights':
-            et = self.norm_dtype or dt
-            return ((x.astype(et) - mean.astype(et)) * inv.astype(et)).astype(dt), (scale, bias)
-        if self.fold != 'none':
-            raise ValueError(f"LayerNorm.fold must be 'none', 'weights' or 'output', got {self.fold!r}")
-        x = x.astype(dt)
-        return (x - mean.astype(dt)) * (inv.astype(dt) * scale.astype(dt)) + bias.astype(dt)
+            return ((xa - mean) * inv).astype(self.dtype), (scale, bias)
+        raise ValueError(f"LayerNorm.fold must be 'weights' or 'output', got {self.fold!r}")
 
 
 class Dense(nn.Module):
@@ -132,8 +125,6 @@ class MLP(nn.Module):
     The first Dense reads the input in float32 and, without `activate_final`, the last one
     returns float32 (module docstring); the hidden activations are in `dtype`.
 
-    `norm_in_dtype`: the LayerNorm's elementwise arithmetic runs in `dtype` (`LayerNorm`
-    above) instead of float32 (`flax.linen.LayerNorm`); the parameters are the same.
     `fold_norm`: a LayerNorm followed by a Dense leaves part of its work to that Dense
     (`Dense(pre=...)`): 'weights', its scale and shift, applied to the weights; 'output',
     its normalisation as well, applied to the matmul's output; 'none': flax's order. The
@@ -144,7 +135,6 @@ class MLP(nn.Module):
     activate_final: bool = False
     layer_norm: bool = False
     dtype: Dtype = jnp.float32
-    norm_in_dtype: bool = False
     fold_norm: str = 'none'
 
     @nn.compact
@@ -162,10 +152,7 @@ class MLP(nn.Module):
             if i + 1 < n or self.activate_final:
                 x = nn.gelu(x.astype(self.dtype))
                 if self.layer_norm and self.fold_norm != 'none' and i + 1 < n:
-                    norm_dtype = self.dtype if self.norm_in_dtype else _out_dtype(self.dtype)
-                    x, pre = LayerNorm(dtype=self.dtype, fold=self.fold_norm, norm_dtype=norm_dtype)(x)
-                elif self.layer_norm and self.norm_in_dtype:
-                    x = LayerNorm(dtype=self.dtype)(x)
+                    x, pre = LayerNorm(dtype=self.dtype, fold=self.fold_norm)(x)
                 elif self.layer_norm:
                     x = nn.LayerNorm(dtype=self.dtype, param_dtype=jnp.float32)(x)
         return x
@@ -187,13 +174,12 @@ class GoalRep(nn.Module):
     rep_dim: int
     layer_norm: bool = True
     dtype: Dtype = jnp.float32
-    norm_in_dtype: bool = False
     fold_norm: str = 'none'
 
     @nn.compact
     def __call__(self, x):
         x = MLP((*self.hidden_dims, self.rep_dim), activate_final=False, layer_norm=self.layer_norm,
-                dtype=self.dtype, norm_in_dtype=self.norm_in_dtype, fold_norm=self.fold_norm)(x)
+                dtype=self.dtype, fold_norm=self.fold_norm)(x)
         return LengthNormalize()(x)
 
 
@@ -209,18 +195,17 @@ class GCValue(nn.Module):
     num_heads: int = 2
     layer_norm: bool = True
     dtype: Dtype = jnp.float32
-    norm_in_dtype: bool = False
     fold_norm: str = 'none'
 
     def setup(self):
         if self.rep_dim is not None:
             self.goal_rep = GoalRep(self.hidden_dims, self.rep_dim, layer_norm=self.layer_norm, dtype=self.dtype,
-                                    norm_in_dtype=self.norm_in_dtype, fold_norm=self.fold_norm)
+                                    fold_norm=self.fold_norm)
         # Each head reads its own copy of the input (in_axes=0): the same values as one shared
         # input, and the input gradient of every head comes out of one reverse pass.
         heads = ensemblize(MLP, self.num_heads, in_axes=0)
         self.heads = heads((*self.hidden_dims, 1), activate_final=False, layer_norm=self.layer_norm,
-                           dtype=self.dtype, norm_in_dtype=self.norm_in_dtype, fold_norm=self.fold_norm)
+                           dtype=self.dtype, fold_norm=self.fold_norm)
 
     def rep(self, observations, goals):
         return self.goal_rep(jnp.concatenate([observations, goals], axis=-1))
@@ -302,13 +287,12 @@ class GCActor(nn.Module):
     layer_norm: bool = False
     final_init_scale: float = 1e-2
     dtype: Dtype = jnp.float32
-    norm_in_dtype: bool = False
     fold_norm: str = 'none'
 
     @nn.compact
     def __call__(self, x):
         h = MLP(self.hidden_dims, activate_final=True, layer_norm=self.layer_norm, dtype=self.dtype,
-                norm_in_dtype=self.norm_in_dtype, fold_norm=self.fold_norm)(x)
+                fold_norm=self.fold_norm)(x)
         mean = nn.Dense(self.action_dim, kernel_init=default_init(self.final_init_scale),
                         dtype=_out_dtype(self.dtype), param_dtype=jnp.float32, precision=END_PRECISION)(h)
         return Gaussian(mean=mean, log_std=jnp.zeros_like(mean))

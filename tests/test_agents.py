@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from mjx_gcrl.agents import AGENTS, GCIVLAgent, HIQLAgent, agent_config, make_agent
-from mjx_gcrl.agents import hiql
-from mjx_gcrl.networks import Gaussian
+from mjx_gcrl.agents import common
+from mjx_gcrl.networks import Gaussian, GCValue
 
 OBS, ACT, B = 4, 2, 16
 TINY = dict(actor_hidden_dims=(16,), value_hidden_dims=(16,))
@@ -45,7 +45,7 @@ def test_expectile_and_ivl_loss_against_numpy():
     next_v_t = np.array([[-0.5, -1.0, -4.0], [-0.2, -1.5, -3.0]])
     v_t = np.array([[-1.2, -1.0, -3.5], [-0.8, -2.0, -3.1]])
     r, m, gamma, tau = np.array([-1.0, -1.0, 0.0]), np.array([1.0, 1.0, 0.0]), 0.9, 0.7
-    loss, info = hiql.ivl_value_loss(jnp.array(v), jnp.array(next_v_t), jnp.array(v_t), jnp.array(r),
+    loss, info = common.ivl_value_loss(jnp.array(v), jnp.array(next_v_t), jnp.array(v_t), jnp.array(r),
                                      jnp.array(m), gamma, tau)
     q = r + gamma * m * next_v_t.min(0)
     adv = q - v_t.mean(0)
@@ -53,20 +53,20 @@ def test_expectile_and_ivl_loss_against_numpy():
     assert (adv >= 0).any() and (adv < 0).any()  # both branches of the expectile weight are used
     np.testing.assert_allclose(loss, expect, rtol=1e-6)
     np.testing.assert_allclose(info['adv_mean'], adv.mean(), rtol=1e-6)
-    np.testing.assert_allclose(hiql.expectile_loss(jnp.array([1.0, -1.0]), jnp.array([2.0, 2.0]), 0.9),
+    np.testing.assert_allclose(common.expectile_loss(jnp.array([1.0, -1.0]), jnp.array([2.0, 2.0]), 0.9),
                                [0.9 * 4, 0.1 * 4], rtol=1e-6)
 
 
 def test_awr_weights_and_loss_against_numpy():
     v = np.array([[0.0, -1.0, -2.0, 0.0], [0.0, -1.0, -1.0, 0.0]])
     nv = np.array([[1.0, -1.0, -1.0, 10.0], [0.0, -2.0, 0.0, 10.0]])
-    w, adv = hiql.awr_weights(jnp.array(v), jnp.array(nv), 3.0)
+    w, adv = common.awr_weights(jnp.array(v), jnp.array(nv), 3.0)
     adv_np = nv.mean(0) - v.mean(0)
     np.testing.assert_allclose(adv, adv_np, rtol=1e-6)
     np.testing.assert_allclose(w, np.minimum(np.exp(3.0 * adv_np), 100.0), rtol=1e-6)
     assert float(w[3]) == 100.0
     logp = np.array([-1.0, -2.0, -0.5, -3.0])
-    np.testing.assert_allclose(hiql.awr_loss(w, jnp.array(logp)), -np.mean(np.asarray(w) * logp), rtol=1e-6)
+    np.testing.assert_allclose(common.awr_loss(w, jnp.array(logp)), -np.mean(np.asarray(w) * logp), rtol=1e-6)
 
 
 def test_gaussian():
@@ -177,16 +177,13 @@ def test_vmapped_seeds_equal_separate_updates():
 
 @pytest.mark.parametrize('name', ['pi-hiql', 'gcivl'])
 def test_update_options_give_the_same_updates(name):
-    """flat_optimizer (Adam over one raveled vector: a different state layout), remat='dots'
-    (elementwise work recomputed in the backward pass) and fold_norm (part of each
-    LayerNorm's work left to the next Dense: its affine step on the weights, or also its
-    normalisation on the matmul's output) and frozen_kernel (the value net's passes without
+    """fold_norm (part of each LayerNorm's work left to the next Dense: its affine step on
+    the weights, or also its normalisation on the matmul's output) and frozen_kernel (the value net's passes without
     gradient as fused Pallas kernels, here in Pallas' interpreter) change how an update runs,
     not what it computes: the same parameters after several steps."""
     key, batches = jax.random.PRNGKey(6), [make_batch(k) for k in jax.random.split(jax.random.PRNGKey(7), 3)]
     out = {}
-    for opts in ({}, {'flat_optimizer': True}, {'remat': 'dots'}, {'fold_norm': 'none'},
-                 {'fold_norm': 'output'}, {'frozen_kernel': 'interpret'}):
+    for opts in ({}, {'fold_norm': 'none'}, {'fold_norm': 'output'}, {'frozen_kernel': 'interpret'}):
         cfg = agent_config(name, **opts, **TINY)
         agent = jax.jit(lambda k: make_agent(name, k, OBS, ACT, cfg))(key)
         if not opts:
@@ -195,8 +192,6 @@ def test_update_options_give_the_same_updates(name):
             agent, info = update(agent, b)
         out[tuple(opts)] = jax.device_get((agent, info))
     base, base_info = out[()]
-    flat = out[('flat_optimizer',)][0]
-    assert len(jax.tree_util.tree_leaves(flat.opt_state)) < len(jax.tree_util.tree_leaves(base.opt_state))
     moved = jax.tree_util.tree_map(lambda a, b: np.abs(a - b).max(), init, base.params)
     assert min(jax.tree_util.tree_leaves(moved)) > 0  # every leaf trained: the comparison is not vacuous
     for opts, (agent, info) in out.items():
@@ -204,8 +199,6 @@ def test_update_options_give_the_same_updates(name):
                                base.params, agent.params)
         for k in base_info:
             np.testing.assert_allclose(info[k], base_info[k], rtol=1e-5, atol=1e-6, err_msg=f'{opts} {k}')
-    with pytest.raises(ValueError, match="unknown remat 'all'.*'dots'"):  # refused when the config is made
-        agent_config(name, remat='all')
     with pytest.raises(ValueError, match="unknown fold_norm 'scale'.*'weights', 'output'"):
         agent_config(name, fold_norm='scale')
     with pytest.raises(ValueError, match="unknown frozen_kernel 'triton'.*'xla', 'pallas', 'interpret'"):
@@ -301,7 +294,7 @@ def test_hiql_batched_value_pass_equals_separate_calls():
     batch = make_batch(jax.random.PRNGKey(4))
     value = agent.params['value']
     v = lambda s, g: agent.nets.value.apply({'params': value}, s, g)
-    rep = lambda s, g: agent.nets.value.apply({'params': value}, s, g, method=hiql.GCValue.rep)
+    rep = lambda s, g: agent.nets.value.apply({'params': value}, s, g, method=GCValue.rep)
     obs, nxt = batch['observations'], batch['next_observations']
     lg, hg, tg = batch['low_actor_goals'], batch['high_actor_goals'], batch['high_actor_targets']
     pre = jax.jit(agent.actor_value_pass)(batch)
@@ -349,7 +342,7 @@ def test_shared_value_forward_equals_separate_terms(name, variant, obstacle):
         total = agent.value_loss(batch, p)[0] + sum(fn(batch, p)[0] for fn in actors)
         return total + eikonal.eikonal_loss(value_fn, p['value'], batch, cfg.eikonal, geometry, key)[0]
 
-    params = hiql.trainable(agent.params)
+    params = common.trainable(agent.params)
     (loss, info), grads = jax.jit(jax.value_and_grad(lambda p: agent.total_loss(batch, p, key), has_aux=True))(params)
     ref_loss, ref_grads = jax.jit(jax.value_and_grad(reference))(params)
     assert float(info['eikonal/loss']) > 0

@@ -66,12 +66,12 @@ def test_train_config_specs():
     from bench.common import op_scope, train_config
     from mjx_gcrl.config import TrainConfig
     base = TrainConfig()
-    a = train_config(base, 'bfloat16:8:foldout:compute')
-    assert (a.dtype, a.seeds, a.fold_norm, a.norm_dtype, a.flat_optimizer) == ('bfloat16', 8, 'output', 'compute', False)
-    b = train_config(a, 'float32:2:unfold:flat')
-    assert (b.dtype, b.seeds, b.fold_norm, b.norm_dtype, b.flat_optimizer) == ('float32', 2, 'none', 'float32', True)
+    a = train_config(base, 'bfloat16:8:foldout:xla')
+    assert (a.dtype, a.seeds, a.fold_norm, a.frozen_kernel) == ('bfloat16', 8, 'output', 'xla')
+    b = train_config(a, 'float32:2:unfold')
+    assert (b.dtype, b.seeds, b.fold_norm, b.frozen_kernel) == ('float32', 2, 'none', TrainConfig.frozen_kernel)
     assert train_config(b, 'bfloat16:8').fold_norm == TrainConfig.fold_norm == 'weights'
-    for bad in ('bfloat16:8:fold:foldout', 'bfloat16:8:fast'):
+    for bad in ('bfloat16:8:fold:foldout', 'bfloat16:8:fast', 'bfloat16:8:flat', 'bfloat16:8:compute'):
         with pytest.raises(SystemExit):
             train_config(base, bad)
     # jax 0.10 wraps the scanned update in closed_call, jax 0.11 in eval_jaxpr

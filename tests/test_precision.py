@@ -74,15 +74,13 @@ def test_bfloat16_values_track_float32_at_trained_scale(fitted):
     assert np.abs((r2 - r) - d).mean() > 0.2
 
 
-@pytest.mark.parametrize('norm_in_dtype', [False, True])
-def test_bfloat16_update_keeps_float32_parameters(norm_in_dtype):
+def test_bfloat16_update_keeps_float32_parameters():
     """One bfloat16 update: parameters stay float32 in the float32 tree (checkpoints move
     between the settings), and every loss is finite."""
     batch = _batch(jax.random.PRNGKey(1))
     trees = {}
     for dtype in ('float32', 'bfloat16'):
-        cfg = agents.agent_config('pi-hiql', value_hidden_dims=(32, 32), actor_hidden_dims=(32, 32), dtype=dtype,
-                                  norm_in_dtype=norm_in_dtype and dtype == 'bfloat16')
+        cfg = agents.agent_config('pi-hiql', value_hidden_dims=(32, 32), actor_hidden_dims=(32, 32), dtype=dtype)
         agent = agents.make_agent('pi-hiql', jax.random.PRNGKey(0), 2, 2, cfg)
         new, info = jax.jit(lambda a, b: a.update(b))(agent, batch)
         assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(new.params))
@@ -99,36 +97,6 @@ def _batch(key, b=64, d=2):
     batch['actions'] = jnp.clip(batch['actions'] / 4, -1, 1)
     batch['rewards'], batch['masks'] = -jnp.ones(b), jnp.ones(b)
     return batch
-
-
-def test_layer_norm_in_compute_dtype():
-    """networks.LayerNorm: in float32 the function of flax's LayerNorm (values and input
-    gradients, same parameters); in bfloat16 within a bfloat16 rounding of it, and its
-    full-size tensors are mostly bfloat16 where flax's are float32."""
-    import flax.linen as nn
-    from mjx_gcrl.networks import LayerNorm
-    x = jax.random.normal(jax.random.PRNGKey(0), (64, 128)) * 2 + 0.5
-    ref_mod = nn.LayerNorm(param_dtype=jnp.float32)
-    p = ref_mod.init(jax.random.PRNGKey(1), x)
-    assert jax.tree.structure(p) == jax.tree.structure(LayerNorm().init(jax.random.PRNGKey(1), x))
-    p = jax.tree.map(lambda u: u + 0.1 * jax.random.normal(jax.random.PRNGKey(2), u.shape), p)
-    loss = lambda mod, dt: lambda v: jnp.sum(jnp.sin(mod.apply(p, v.astype(dt)).astype(jnp.float32)))
-    ref, ref_g = nn.LayerNorm(param_dtype=jnp.float32).apply(p, x), jax.grad(loss(ref_mod, jnp.float32))(x)
-    np.testing.assert_allclose(LayerNorm().apply(p, x), ref, atol=2e-6)
-    np.testing.assert_allclose(jax.grad(loss(LayerNorm(), jnp.float32))(x), ref_g, atol=2e-6)
-    bf = jnp.bfloat16
-    y = LayerNorm(dtype=bf).apply(p, x.astype(bf))
-    assert y.dtype == bf
-    np.testing.assert_allclose(np.asarray(y, np.float32), ref, atol=0.05, rtol=0.02)
-    g = jax.grad(loss(LayerNorm(dtype=bf), bf))(x)
-    np.testing.assert_allclose(np.asarray(g, np.float32), ref_g, atol=0.05, rtol=0.05)
-
-    def big_f32(mod):  # float32 arrays of the input's size in the forward + backward jaxpr
-        jp = jax.make_jaxpr(jax.grad(loss(mod, bf)))(x)
-        return sum(1 for e in jp.jaxpr.eqns for v in e.outvars
-                   if v.aval.shape == x.shape and v.aval.dtype == jnp.float32)
-    # 14 against 23 here (the loss itself adds 4 of each)
-    assert big_f32(LayerNorm(dtype=bf)) < 0.7 * big_f32(nn.LayerNorm(dtype=bf, param_dtype=jnp.float32))
 
 
 def test_folded_layer_norm_is_the_same_network():

@@ -9,13 +9,12 @@ from typing import Any, NamedTuple, Optional, Tuple
 import flax
 import jax
 import jax.numpy as jnp
-import optax
 
 from mjx_gcrl import eikonal, fused
-from mjx_gcrl.agents.hiql import (actor_info, awr_loss, awr_weights, check_remat, ivl_value_loss, loss_grad,
-                                  online_value_and_eikonal, optimizer, polyak, prefixed, trainable)
+from mjx_gcrl.agents.common import (actor_info, apply_gradients, awr_loss, awr_weights, ivl_value_loss,
+                                    online_value_and_eikonal, optimizer, polyak, prefixed, trainable)
 from mjx_gcrl.eikonal import EikonalConfig, SpeedGeometry
-from mjx_gcrl.networks import GCActor, GCValue
+from mjx_gcrl.networks import FOLD_NORMS, GCActor, GCValue
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,9 +43,6 @@ class GCIVLConfig:
     """The Eikonal regulariser on the value net (weight 0 = plain GCIVL)."""
     dtype: str = 'float32'
     """Compute dtype of the networks (params stay float32), e.g. 'bfloat16'."""
-    norm_in_dtype: bool = False
-    """Run the LayerNorms' elementwise arithmetic in `dtype` (statistics still accumulated in
-    float32); off: float32, as flax's LayerNorm. Same parameters either way."""
     fold_norm: str = 'weights'
     """Leave part of each LayerNorm's work to the Dense after it (`networks.MLP`): 'weights',
     its scale and shift, applied to the weights; 'output', its normalisation as well, applied
@@ -55,13 +51,10 @@ class GCIVLConfig:
     frozen_kernel: str = 'xla'
     """How the value net's passes without gradient run (the target net's, the actor's AWR
     weights'): 'xla', 'pallas' or 'interpret' (`fused.FrozenValue`)."""
-    flat_optimizer: bool = False
-    """Run Adam over all parameters raveled into one vector (`optimizer`); same updates."""
-    remat: str = 'none'
-    """Rematerialisation of the loss's backward pass: 'none' or 'dots' (`loss_grad`)."""
 
     def __post_init__(self):
-        check_remat(self.remat, self.fold_norm)
+        if self.fold_norm not in FOLD_NORMS:
+            raise ValueError(f'unknown fold_norm {self.fold_norm!r}; available: {", ".join(map(repr, FOLD_NORMS))}')
         fused.check_frozen_kernel(self.frozen_kernel, self.layer_norm, self.value_hidden_dims)
 
 
@@ -71,7 +64,7 @@ class GCIVLNetworks(NamedTuple):
 
 
 def build_networks(cfg: GCIVLConfig, act_dim: int) -> GCIVLNetworks:
-    kw = dict(dtype=jnp.dtype(cfg.dtype), norm_in_dtype=cfg.norm_in_dtype, fold_norm=cfg.fold_norm)
+    kw = dict(dtype=jnp.dtype(cfg.dtype), fold_norm=cfg.fold_norm)
     return GCIVLNetworks(
         value=GCValue(tuple(cfg.value_hidden_dims), rep_dim=None, layer_norm=cfg.layer_norm, **kw),
         actor=GCActor(tuple(cfg.actor_hidden_dims), act_dim, layer_norm=cfg.actor_layer_norm, **kw))
@@ -145,13 +138,9 @@ class GCIVLAgent(flax.struct.PyTreeNode):
 
     def update(self, batch):
         rng, key = jax.random.split(self.rng)
-        params = trainable(self.params)
-        grads, info = loss_grad(self.config, lambda p: self.total_loss(batch, p, key), params)
-        updates, opt_state = optimizer(self.config).update(grads, self.opt_state, params)
-        params = optax.apply_updates(params, updates)
+        params, opt_state, info = apply_gradients(self, batch, key)
         # The target moves towards the online net of before this update (OGBench's order).
         target = polyak(self.params['value'], self.params['target_value'], self.config.tau)
-        info['grad_norm'] = optax.tree.norm(grads)
         return self.replace(params={**params, 'target_value': target}, opt_state=opt_state, rng=rng), info
 
     def sample_actions(self, observations, goals, key=None, temperature=0.0):

@@ -5,8 +5,7 @@ norm sqrt(rep_dim)) plus two value heads on concat(s, phi([s; g])); a target cop
 a low actor pi(a | s, phi([s; w])) that never trains phi; a high actor that predicts
 phi([s; s_{t+k}]) from concat(s, g).
 
-The array-level losses (`expectile_loss`, `ivl_value_loss`, `awr_weights`, `awr_loss`)
-and `polyak` are shared with GCIVL.
+The losses, the target step and the optimiser are shared with GCIVL (`agents.common`).
 """
 
 from __future__ import annotations
@@ -19,133 +18,12 @@ from typing import Any, NamedTuple, Optional, Tuple
 import flax
 import jax
 import jax.numpy as jnp
-import optax
 
 from mjx_gcrl import eikonal, fused
+from mjx_gcrl.agents.common import (actor_info, apply_gradients, awr_loss, awr_weights, ivl_value_loss,
+                                    online_value_and_eikonal, optimizer, polyak, prefixed, trainable)
 from mjx_gcrl.eikonal import EikonalConfig, SpeedGeometry
-from mjx_gcrl.networks import GCActor, GCValue, value_and_state_gradients
-
-ADV_WEIGHT_CLIP = 100.0
-
-
-# ----------------------------------------------------------------------------------------
-# Array-level losses (pure functions of network outputs; tested against numpy).
-
-
-def expectile_loss(adv, diff, expectile):
-    """|tau - 1(adv < 0)| * diff^2: the asymmetric weight is chosen by the advantage."""
-    weight = jnp.where(adv >= 0, expectile, 1 - expectile)
-    return weight * diff ** 2
-
-
-def ivl_value_loss(v, next_v_target, v_target, rewards, masks, discount, expectile):
-    """OGBench's implicit V-learning loss over an ensemble; values are [H, B].
-
-    The advantage uses the target net (min over heads for the next value, mean over heads
-    for the current one); each head regresses to its own target-head backup.
-    """
-    q = rewards + discount * masks * jnp.min(next_v_target, axis=0)
-    adv = q - jnp.mean(v_target, axis=0)
-    q_heads = rewards + discount * masks * next_v_target
-    loss = jnp.sum(jnp.mean(expectile_loss(adv, q_heads - v, expectile), axis=-1))
-    info = {'loss': loss, 'v_mean': v.mean(), 'v_max': v.max(), 'v_min': v.min(), 'adv_mean': adv.mean(),
-            'adv_pos_frac': jnp.mean(adv >= 0)}
-    return loss, info
-
-
-def awr_weights(v, next_v, alpha):
-    """exp(alpha * (mean_h V(s', g) - mean_h V(s, g))), clipped at 100, no gradient. Values [H, B]."""
-    adv = jnp.mean(next_v, axis=0) - jnp.mean(v, axis=0)
-    w = jnp.minimum(jnp.exp(alpha * adv), ADV_WEIGHT_CLIP)
-    return jax.lax.stop_gradient(w), jax.lax.stop_gradient(adv)
-
-
-def awr_loss(weights, log_prob):
-    return -jnp.mean(weights * log_prob)
-
-
-def actor_info(loss, weights, adv, dist, target):
-    return {'loss': loss, 'adv_mean': adv.mean(), 'weight_mean': weights.mean(),
-            'weight_clip_frac': jnp.mean(weights >= ADV_WEIGHT_CLIP),
-            'bc_log_prob': dist.log_prob(target).mean(), 'mse': jnp.mean((dist.mode() - target) ** 2)}
-
-
-def polyak(online, target, tau):
-    return jax.tree_util.tree_map(lambda o, t: tau * o + (1 - tau) * t, online, target)
-
-
-def prefixed(prefix, info):
-    return {f'{prefix}/{k}': v for k, v in info.items()}
-
-
-def trainable(params):
-    return {k: v for k, v in params.items() if k != 'target_value'}
-
-
-REMAT_POLICIES = {'none': None, 'dots': jax.checkpoint_policies.dots_saveable}
-
-
-FOLD_NORMS = ('none', 'weights', 'output')
-
-
-def check_remat(remat: str, fold_norm: str = 'none'):
-    """Agent configs call this on construction: an unknown remat policy or LayerNorm fold is
-    refused before anything compiles."""
-    if remat not in REMAT_POLICIES:
-        raise ValueError(f'unknown remat {remat!r}; available: {", ".join(map(repr, REMAT_POLICIES))}')
-    if fold_norm not in FOLD_NORMS:
-        raise ValueError(f'unknown fold_norm {fold_norm!r}; available: {", ".join(map(repr, FOLD_NORMS))}')
-
-
-def loss_grad(cfg, loss_fn, params):
-    """grad of `loss_fn(params) -> (loss, info)` with `cfg.remat`'s rematerialisation:
-    'none' keeps every residual the forward pass makes for the backward one; 'dots' keeps only
-    matmul outputs and recomputes the elementwise work (GELU, LayerNorm) inside the backward
-    pass. The same values; fewer stored activations for more arithmetic."""
-    policy = REMAT_POLICIES[cfg.remat]
-    if policy is not None:
-        loss_fn = jax.checkpoint(loss_fn, policy=policy)
-    return jax.grad(loss_fn, has_aux=True)(params)
-
-
-def optimizer(cfg) -> optax.GradientTransformation:
-    """Adam at `cfg.lr`; with `cfg.flat_optimizer`, over the parameters raveled into one
-    vector (`optax.flatten`): the same arithmetic, as one elementwise pass instead of one
-    per parameter leaf. The optimiser state's layout differs, so checkpoints of one do not
-    restore into the other."""
-    tx = optax.adam(cfg.lr)
-    return optax.flatten(tx) if cfg.flat_optimizer else tx
-
-
-def online_value_and_eikonal(cfg: EikonalConfig, value_net, value_params, batch, geometry, key):
-    """V(s, g) of the online value net on (observations, value_goals), and the Eikonal term.
-
-    With the regulariser on, V and its input derivative come from one forward pass of the
-    value net, shared by the value loss and the residual; input gradients (here and at the
-    obstacle term's wall points) come from `value_and_state_gradients`. Returns
-    (V [H, B], loss, info); loss 0 and info {} when the regulariser is off.
-    """
-    def value_fn(p, s, g):
-        return value_net.apply({'params': p}, s, g)
-
-    def gradients_fn(fn, p, s, g):
-        del fn  # value_fn is value_net's apply: take the cheaper per-head reverse pass
-        return value_and_state_gradients(value_net, p, s, g)[1]
-
-    obs, goals = batch['observations'], batch['value_goals']
-    if not cfg.enabled:
-        return value_fn(value_params, obs, goals), 0.0, {}
-    if cfg.variant == 'eikonal':
-        v, derivative = value_and_state_gradients(value_net, value_params, obs, goals)
-    else:
-        v, derivative = eikonal.value_and_directional_derivatives(value_fn, value_params, obs, goals,
-                                                                  batch['next_observations'] - obs)
-    loss, info = eikonal.eikonal_loss(value_fn, value_params, batch, cfg, geometry, key, derivative=derivative,
-                                      gradients_fn=gradients_fn)
-    return v, loss, info
-
-
-# ----------------------------------------------------------------------------------------
+from mjx_gcrl.networks import FOLD_NORMS, GCActor, GCValue
 
 
 @dataclasses.dataclass(frozen=True)
@@ -178,9 +56,6 @@ class HIQLConfig:
     """The Eikonal regulariser on the value net (weight 0 = plain HIQL)."""
     dtype: str = 'float32'
     """Compute dtype of the networks (params stay float32), e.g. 'bfloat16'."""
-    norm_in_dtype: bool = False
-    """Run the LayerNorms' elementwise arithmetic in `dtype` (statistics still accumulated in
-    float32); off: float32, as flax's LayerNorm. Same parameters either way."""
     fold_norm: str = 'weights'
     """Leave part of each LayerNorm's work to the Dense after it (`networks.MLP`): 'weights',
     its scale and shift, applied to the weights; 'output', its normalisation as well, applied
@@ -189,13 +64,10 @@ class HIQLConfig:
     frozen_kernel: str = 'xla'
     """How the value net's passes without gradient run (the target net's, `actor_value_pass`):
     'xla', 'pallas' or 'interpret' (`fused.FrozenValue`)."""
-    flat_optimizer: bool = False
-    """Run Adam over all parameters raveled into one vector (`optimizer`); same updates."""
-    remat: str = 'none'
-    """Rematerialisation of the loss's backward pass: 'none' or 'dots' (`loss_grad`)."""
 
     def __post_init__(self):
-        check_remat(self.remat, self.fold_norm)
+        if self.fold_norm not in FOLD_NORMS:
+            raise ValueError(f'unknown fold_norm {self.fold_norm!r}; available: {", ".join(map(repr, FOLD_NORMS))}')
         fused.check_frozen_kernel(self.frozen_kernel, self.layer_norm, self.value_hidden_dims)
 
 
@@ -206,7 +78,7 @@ class HIQLNetworks(NamedTuple):
 
 
 def build_networks(cfg: HIQLConfig, act_dim: int) -> HIQLNetworks:
-    kw = dict(dtype=jnp.dtype(cfg.dtype), norm_in_dtype=cfg.norm_in_dtype, fold_norm=cfg.fold_norm)
+    kw = dict(dtype=jnp.dtype(cfg.dtype), fold_norm=cfg.fold_norm)
     return HIQLNetworks(
         value=GCValue(tuple(cfg.value_hidden_dims), rep_dim=cfg.rep_dim, layer_norm=cfg.layer_norm, **kw),
         low_actor=GCActor(tuple(cfg.actor_hidden_dims), act_dim, layer_norm=cfg.actor_layer_norm, **kw),
@@ -325,14 +197,10 @@ class HIQLAgent(flax.struct.PyTreeNode):
 
     def update(self, batch):
         rng, key = jax.random.split(self.rng)
-        params = trainable(self.params)
-        grads, info = loss_grad(self.config, lambda p: self.total_loss(batch, p, key), params)
-        updates, opt_state = optimizer(self.config).update(grads, self.opt_state, params)
-        params = optax.apply_updates(params, updates)
+        params, opt_state, info = apply_gradients(self, batch, key)
         # The target heads move towards the online heads of before this update (OGBench's order).
         target = {'heads': polyak(self.params['value']['heads'], self.params['target_value']['heads'],
                                   self.config.tau)}
-        info['grad_norm'] = optax.tree.norm(grads)
         return self.replace(params={**params, 'target_value': target}, opt_state=opt_state, rng=rng), info
 
     def sample_actions(self, observations, goals, key=None, temperature=0.0):
