@@ -22,6 +22,8 @@ def test_help_lists_every_field(script, fields):
     for f in fields:
         assert f in out.stdout, f
     assert 'Gradient updates per seed' in out.stdout or script != 'train.py'  # field docstrings are shown
+    flags = {'--flat-optimizer', '--remat', '--norm-dtype'}  # deleted options (no measured gain)
+    assert not flags & set(out.stdout.split()), flags & set(out.stdout.split())
 
 
 @pytest.mark.parametrize('script,args,msg', [
@@ -35,3 +37,5 @@ def test_bad_names_exit_with_a_message(script, args, msg):
                          cwd=ROOT, timeout=300, env={**os.environ, 'JAX_PLATFORMS': 'cpu'})
     assert out.returncode != 0
     assert msg in out.stderr, out.stderr[-2000:]
+    # MJX's note about its optional Warp backend, printed at import, is not shown to users
+    assert 'warp' not in (out.stdout + out.stderr).lower(), out.stdout[-2000:]
