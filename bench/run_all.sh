@@ -19,13 +19,14 @@ set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 OUT=${OUT:-bench/out}; mkdir -p "$OUT"; export OUT
 # the device tool brings back 8 files at most: `fold` moves each step's tables into tables.md as it ends
-fold() { for f in "$OUT"/*.md; do [ "$f" = "$OUT/tables.md" ] || { cat "$f"; echo; rm "$f"; } >> "$OUT/tables.md"; done
-         rm -f "$OUT"/*.json; }
+fold() { for f in "$OUT"/*.md; do case "$f" in "$OUT/tables.md"|"$OUT/reference.md") ;;
+           *) { cat "$f"; echo; rm "$f"; } >> "$OUT/tables.md";; esac; done
+         find "$OUT" -maxdepth 1 -name '*.json' ! -name reference.json -delete; }
 run() { local t=$1; shift; echo "+ $*"; timeout "$t" python3 "$@" 2>&1 | grep -v -i 'warp' | tee -a "$OUT/bench.log" | tail -12; }
 if [ "${1:-}" = precision ]; then
   # bfloat16 with float32 ends against the program before them (OLD: a directory holding that
   # program's mjx_gcrl/ and bench/): the error at trained scale, then 8 bf16 Pi-HIQL seeds' updates/s,
-  # old, new (and its LayerNorm folds), old again (~8 min)
+  # old, new, old again (~6 min)
   old=$(cd "${OLD:-.old}" && pwd); site=$PWD/.site; cp bench/bench_precision.py "$old/bench/"
   nvidia-smi --query-gpu=name --format=csv,noheader
   for tree in "$old" "$PWD"; do
@@ -34,10 +35,10 @@ if [ "${1:-}" = precision ]; then
         --out-name "precision_$tag.md"); fold
   done
   timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
-  # old, new (with its LayerNorm folds beside the default), old again (the spread)
+  # old, new (NEW_CONFIGS, e.g. its LayerNorm folds beside the default), old again (the spread)
   for tree in "$old" "$PWD" "$old"; do
     tag=$([ "$tree" = "$PWD" ] && echo new || echo old)
-    configs=$([ "$tree" = "$PWD" ] && echo "bfloat16:8:unfold bfloat16:8 bfloat16:8:foldout" || echo bfloat16:8)
+    configs=$([ "$tree" = "$PWD" ] && echo "${NEW_CONFIGS:-bfloat16:8}" || echo bfloat16:8)
     (cd "$tree" && PYTHONPATH="$site:$tree" run 260 bench/bench_train.py --agents pi-hiql --chunk 500 \
         --host-updates 0 --configs $configs --dataset-dir /tmp/ds --label "$tag program" \
         --out-name "train_$tag.md"); fold
@@ -56,7 +57,12 @@ if [ "${1:-}" = reference ]; then
         > "$OUT/reference_$agent.log" 2>&1 &
   done
   wait
-  grep -h -A6 "^## " "$OUT"/reference_*.log > "$OUT/tables.md"; rm -f "$OUT"/bench_reference.*
+  # three files back: the tables, every result, the logs' ends
+  grep -h -A6 "^## " "$OUT"/reference_*.log > "$OUT/reference.md"
+  python3 -c "import json, glob; json.dump({f: json.load(open(f)) for f in sorted(glob.glob('$OUT/reference_*.json'))}, open('$OUT/reference.json', 'w'), indent=1)"
+  for f in "$OUT"/reference_*.log; do echo "== $f"; grep -v -i warp "$f" | tail -25; done > "$OUT/reference.log"
+  rm -f "$OUT"/bench_reference.* "$OUT"/reference_*
+  [ "${2:-}" = then-precision ] && exec bash "$0" precision
   exit
 fi
 if [ "${1:-}" = protocol ]; then
