@@ -51,7 +51,7 @@ if [ "${1:-}" = reference ]; then
   ref=$(cd "${REF:-.ref}" && pwd)
   python3 collect.py --dataset pointmaze-medium-navigate --out-dir /tmp/ds 2>&1 | grep -v -i warp | tail -2
   for agent in ${REF_AGENTS:-pi-hiql hiql gcivl}; do
-    timeout 540 python3 bench/bench_reference.py --agents "$agent" --seeds "${REF_SEEDS:-8}" --steps 10000 \
+    timeout "${REF_TIMEOUT:-540}" python3 bench/bench_reference.py --agents "$agent" --seeds "${REF_SEEDS:-8}" --steps 10000 \
         --episodes 10 --hidden 256 256 --batch 256 --dataset-dir /tmp/ds --jobs "${REF_JOBS:-4}" \
         --ogbench-impls "$ref/ogbench_impls" --eik-hiql "$ref/eik_hiql" --out "$OUT/reference_$agent.json" \
         > "$OUT/reference_$agent.log" 2>&1 &
