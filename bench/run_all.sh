@@ -35,8 +35,8 @@ if [ "${1:-}" = precision ]; then
         --out-name "precision_$tag.md"); fold
   done
   timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
-  # old, new (NEW_CONFIGS, e.g. its LayerNorm folds beside the default), old again (the spread)
-  for tree in "$old" "$PWD" "$old"; do
+  # old, new (NEW_CONFIGS, e.g. its LayerNorm folds beside the default), and with OLD_AGAIN=1 old again (the spread)
+  for tree in "$old" "$PWD" ${OLD_AGAIN:+"$old"}; do
     tag=$([ "$tree" = "$PWD" ] && echo new || echo old)
     configs=$([ "$tree" = "$PWD" ] && echo "${NEW_CONFIGS:-bfloat16:8}" || echo bfloat16:8)
     (cd "$tree" && PYTHONPATH="$site:$tree" run 260 bench/bench_train.py --agents pi-hiql --chunk 500 \
