@@ -32,6 +32,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -166,22 +167,28 @@ def main(argv=None):
                 os.replace(tmp, path)
 
     pool = concurrent.futures.ThreadPoolExecutor(max(1, args.jobs))
-    pending = {}
-    if args.only != 'ours':
-        for agent in args.agents:
-            if agent in REFERENCES:
-                for s in range(args.seeds):
-                    pending[(agent, s)] = pool.submit(run_reference, args, agent, s, dataset)
+    lock = threading.Lock()
+
+    def reference_seed(agent, seed):
+        r = run_reference(args, agent, seed, dataset)
+        with lock:  # each result is printed and saved as it ends
+            results.setdefault(agent, {}).setdefault('reference', []).append(r)
+            print(f'{agent} reference seed {seed}: {100 * r["success"]:.1f} %', flush=True)
+            save()
+
+    pending = [pool.submit(reference_seed, agent, s) for agent in args.agents if agent in REFERENCES
+               for s in range(args.seeds)] if args.only != 'ours' else []
     for agent in args.agents:
         if args.only != 'reference':
-            results.setdefault(agent, {})['ours'] = run_ours(args, agent, args.dataset_dir)
-            print(f'{agent} ours: {pct(results[agent]["ours"]["success"])} %', flush=True)
-            save()
-    for (agent, s), fut in pending.items():
-        r = fut.result()
-        results.setdefault(agent, {}).setdefault('reference', []).append(r)
-        print(f'{agent} reference seed {s}: {100 * r["success"]:.1f} %', flush=True)
-        save()
+            ours = run_ours(args, agent, args.dataset_dir)
+            with lock:
+                results.setdefault(agent, {})['ours'] = ours
+                print(f'{agent} ours: {pct(ours["success"])} %', flush=True)
+                save()
+    for fut in pending:
+        fut.result()
+    for agent in results:
+        results[agent].get('reference', []).sort(key=lambda r: r['seed'])
 
     from bench.common import table
     rows = []
