@@ -1,6 +1,6 @@
 """OGBench's ant maze in MJX: the ant built with `mujoco.MjSpec`, and `AntMazeEnv`.
 
-The body is the classic 4-legged ant of OGBench's locomaze (docs FACTS.md section 2),
+The body is the classic 4-legged ant of OGBench's locomaze,
 written here field by field; tests/test_ant.py checks every compiled model field and
 the trajectories against the `ogbench` package's env (identical on the C engine). The
 start pose is OGBench's: gymnasium's MujocoEnv resets to the model's qpos0 (torso at z

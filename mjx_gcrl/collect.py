@@ -1,6 +1,6 @@
 """Offline dataset generation with the MJX env: vmap over episodes, lax.scan over time.
 
-Recipes (OGBench's, FACTS.md section 3) are JSON cards in `datasets/<name>.json`; a
+Recipes (OGBench's) are JSON cards in `datasets/<name>.json`; a
 user adds a dataset by adding a card. Output is OGBench's file layout. The episode batch
 is split over a device mesh (mjx_gcrl.sharding); the numbers do not depend on its size.
 """
