@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 
@@ -71,11 +72,17 @@ def ogbench_env(env: str, episode_length: int):
     return gymnasium.make(name, max_episode_steps=episode_length)
 
 
+@jax.jit
+def _deterministic_action(agent, obs, goal):
+    # The agent is an argument, not a constant: one compile serves every seed.
+    return agent.sample_actions(obs, goal, None, temperature=0.0)
+
+
 def ogbench_success(env, agent, num_tasks: int, episodes: int) -> np.ndarray:
     """Per-task success [T] of one agent's deterministic policy in an `ogbench_env`, stepped on
     the CPU: episode e of every task resets with seed e, and an episode counts as a success
     when the env reports success at its last step (OGBench's evaluate)."""
-    act = jax.jit(lambda o, g: agent.sample_actions(o, g, None, temperature=0.0))
+    act = functools.partial(_deterministic_action, agent)
     per_task = np.zeros(num_tasks)
     for t in range(num_tasks):
         wins = 0

@@ -46,6 +46,12 @@ FOLD_NORMS = ('none', 'weights', 'output')
 """How an MLP's LayerNorm shares its work with the Dense after it (`MLP.fold_norm`)."""
 
 
+def check_fold_norm(fold_norm: str) -> None:
+    """Agent configs call this on construction: an unknown fold is refused before anything compiles."""
+    if fold_norm not in FOLD_NORMS:
+        raise ValueError(f'unknown fold_norm {fold_norm!r}; available: {", ".join(map(repr, FOLD_NORMS))}')
+
+
 class LayerNorm(nn.Module):
     """A LayerNorm that leaves part of its work to the Dense after it (`MLP.fold_norm`).
 

@@ -14,7 +14,7 @@ from mjx_gcrl import eikonal, fused
 from mjx_gcrl.agents.common import (actor_info, apply_gradients, awr_loss, awr_weights, ivl_value_loss,
                                     online_value_and_eikonal, optimizer, polyak, prefixed, trainable)
 from mjx_gcrl.eikonal import EikonalConfig, SpeedGeometry
-from mjx_gcrl.networks import FOLD_NORMS, GCActor, GCValue
+from mjx_gcrl.networks import GCActor, GCValue, check_fold_norm
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,8 +53,7 @@ class GCIVLConfig:
     weights'): 'xla', 'pallas' or 'interpret' (`fused.FrozenValue`)."""
 
     def __post_init__(self):
-        if self.fold_norm not in FOLD_NORMS:
-            raise ValueError(f'unknown fold_norm {self.fold_norm!r}; available: {", ".join(map(repr, FOLD_NORMS))}')
+        check_fold_norm(self.fold_norm)
         fused.check_frozen_kernel(self.frozen_kernel, self.layer_norm, self.value_hidden_dims)
 
 
