@@ -7,7 +7,7 @@ Examples:
 
 import dataclasses
 import sys
-from typing import Literal, Optional
+from typing import Optional
 
 import tyro
 
@@ -24,10 +24,6 @@ class CollectConfig:
     """Output directory."""
     seed: Optional[int] = None
     """Seed (default: the card's)."""
-    solver_loop: Literal['while', 'scan', 'auto'] = 'while'
-    """MJX constraint solver loop: MJX's while loop, or a fixed-trip masked scan (same
-    results, no host round trip per iteration on a GPU); 'auto': scan on a GPU, while
-    elsewhere (see README, Physics)."""
 
 
 def main(argv=None):
@@ -35,8 +31,7 @@ def main(argv=None):
     from mjx_gcrl import collect
 
     try:
-        collect.write_dataset(cfg.dataset, cfg.out_dir, num_episodes=cfg.num_episodes, seed=cfg.seed,
-                              solver_loop=cfg.solver_loop)
+        collect.write_dataset(cfg.dataset, cfg.out_dir, num_episodes=cfg.num_episodes, seed=cfg.seed)
     except ValueError as e:
         sys.exit(f'error: {e}')
 

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from bench.common import table
-from mjx_gcrl import collect, physics
+from mjx_gcrl import collect
 from mjx_gcrl.config import TrainConfig
 from mjx_gcrl.runner import atomic_write
 from mjx_gcrl.trainer import Trainer, dataset_from_episodes, eval_keys, seed_keys
@@ -79,15 +79,13 @@ def main():
     p.add_argument('--eval-episodes', type=int, default=50)
     p.add_argument('--dtype', default='float32')
     p.add_argument('--num-episodes', type=int, default=None, help='dataset size override (default: the card)')
-    p.add_argument('--solver-loop', default='while', choices=physics.SOLVER_LOOPS,
-                   help='TrainConfig.solver_loop for collection and evaluation')
     a = p.parse_args()
     dev = jax.devices()[0].device_kind
-    log = dict(env=a.env, device=dev, seeds=a.seeds, dtype=a.dtype, chunk=a.chunk, solver_loop=a.solver_loop)
+    log = dict(env=a.env, device=dev, seeds=a.seeds, dtype=a.dtype, chunk=a.chunk)
 
     trainers = {ag: Trainer(TrainConfig(env=a.env, agent=ag, seeds=a.seeds, eval_episodes=a.eval_episodes,
                                         dtype=a.dtype, log_interval=a.chunk, eval_interval=a.chunk,
-                                        solver_loop=a.solver_loop, progress=False)) for ag in a.agents}
+                                        progress=False)) for ag in a.agents}
     tr0 = next(iter(trainers.values()))
     recipe = tr0.recipe
     n_eps = a.num_episodes or recipe.num_episodes

@@ -107,8 +107,6 @@ def main():
                    help='MJX solver budgets "iterations/ls_iterations", or "default" (AntMazeEnv\'s)')
     p.add_argument('--max-contacts', nargs='+', type=int, default=[-1],
                    help='contacts MJX keeps per env (0: all; -1: AntMazeEnv\'s default)')
-    p.add_argument('--solver-loops', nargs='+', default=['while'], choices=['while', 'scan'],
-                   help="EnvConfig.solver_loop: MJX's while loop, or a fixed-trip masked scan (same results)")
     p.add_argument('--steps', type=int, default=100, help='env steps per timed run')
     p.add_argument('--parity-envs', type=int, default=16)
     p.add_argument('--parity-steps', type=int, default=20)
@@ -143,13 +141,11 @@ def main():
         floor = np.abs(c_pert - c_final).max(-1)
         floor_traj = np.abs(c_pert_traj - c_traj).max(-1)
         for walls in a.walls:
-            for solver, max_con, loop in [(s, c, lp) for s in a.solvers for c in a.max_contacts
-                                          for lp in a.solver_loops]:
+            for solver, max_con in [(s, c) for s in a.solvers for c in a.max_contacts]:
                 it, ls = (None, None) if solver == 'default' else map(int, solver.split('/'))
                 env = make_env(EnvConfig(body='ant', maze=layout, walls=walls, solver_iterations=it, ls_iterations=ls,
-                                         max_contacts=None if max_con < 0 else max_con, solver_loop=loop))
+                                         max_contacts=None if max_con < 0 else max_con))
                 label = f'MJX walls={walls} solver={env.mj_model.opt.iterations}/{env.mj_model.opt.ls_iterations}'
-                label += f' ({loop} loop)' if len(a.solver_loops) > 1 or loop != 'while' else ''
                 ncon = len(mjx.make_data(env.model)._impl.contact.dist)
                 run = make_run(env, n_par)
                 parity = None

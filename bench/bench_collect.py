@@ -42,13 +42,9 @@ def main():
     p.add_argument('--integrators', nargs='+', default=['rk4'])
     p.add_argument('--episodes', type=int, default=None)
     p.add_argument('--repeats', type=int, default=2, help='timed runs after the first (compiling) one')
-    p.add_argument('--unroll', nargs='+', type=int, default=[0])
     p.add_argument('--steps', type=int, default=None, help='override the episode length (time scales linearly)')
     p.add_argument('--solvers', nargs='+', default=['default'],
-                   help="MJX solver budgets 'iterations:ls_iterations[:unrolled]' ('default': the body's; OGBench's "
-                        "XML: 100:50; ':unrolled': the line search unrolled, EnvConfig.unroll_line_search)")
-    p.add_argument('--solver-loops', nargs='+', default=['while'], choices=['while', 'scan'],
-                   help="EnvConfig.solver_loop: MJX's while loop, or a fixed-trip masked scan (same results)")
+                   help="MJX solver budgets 'iterations:ls_iterations' ('default': the body's; OGBench's XML: 100:50)")
     a = p.parse_args()
     recipe = collect.load_recipe(a.dataset)
     if a.steps:
@@ -63,21 +59,16 @@ def main():
         except (ImportError, ModuleNotFoundError, OSError) as e:
             print(f'ogbench baseline unavailable: {e}', flush=True)
             sps = None
-    for walls, integ, unroll, solver, loop in itertools.product(a.walls, a.integrators, a.unroll, a.solvers,
-                                                                a.solver_loops):
-        parts = solver.split(':')
-        unrolled = parts[-1] == 'unrolled'
-        it, ls = (None, None) if parts[0] == 'default' else map(int, parts[:2])
-        env = make_env(EnvConfig(body=recipe.body, maze=recipe.maze, walls=walls, integrator=integ, unroll_substeps=bool(unroll),
-                                solver_iterations=it, ls_iterations=ls, solver_loop=loop, unroll_line_search=unrolled))
+    for walls, integ, solver in itertools.product(a.walls, a.integrators, a.solvers):
+        it, ls = (None, None) if solver == 'default' else map(int, solver.split(':'))
+        env = make_env(EnvConfig(body=recipe.body, maze=recipe.maze, walls=walls, integrator=integ,
+                                 solver_iterations=it, ls_iterations=ls))
         fn = jax.jit(collect.make_collect_episodes(env, recipe))
         keys = jax.random.split(jax.random.PRNGKey(0), n)
         first, best, out = timed(fn, keys, repeats=a.repeats)
         tps = n * recipe.episode_steps / best
         name = f'MJX walls={walls} {integ} solver {env.mj_model.opt.iterations}/{env.mj_model.opt.ls_iterations}'
-        name += f' ({loop} loop)' if len(a.solver_loops) > 1 or loop != 'while' else ''
-        name += ', line search unrolled' if unrolled else ''
-        rows.append([name + (' unrolled' if unroll else ''), len(env.mj_model.geom_bodyid), f'{first - best:.1f}',
+        rows.append([name, len(env.mj_model.geom_bodyid), f'{first - best:.1f}',
                      f'{best:.2f}', f'{tps:,.0f}', f'{tps / sps:.1f}x' if sps else '-'])
         print(rows[-1], flush=True)
     table(f'{a.dataset}: {n} episodes x {recipe.episode_steps} steps on {jax.devices()[0].device_kind}',

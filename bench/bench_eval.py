@@ -1,36 +1,26 @@
 """Batched evaluation speed: tasks x episodes x 1000 steps with a Pi-HIQL policy in MJX.
 
   python bench/bench_eval.py [--env pointmaze-medium-navigate] [--episodes 50] [--seeds 1 8]
-  python bench/bench_eval.py --seeds 1 --variants trainer agent zero unroll
+  python bench/bench_eval.py --seeds 1 --variants trainer agent zero
 
 Variants (each its own compiled program, timed on the same device in the same run):
   trainer  `Trainer.evaluate`, the program train.py runs (vmapped over seeds): the baseline
   agent    `evaluate.make_evaluate` with seed 0's policy, no seed vmap
   zero     the same rollout with a zero action: the physics and bookkeeping alone
-  unroll   `agent` on an env with `EnvConfig.unroll_substeps` (the 5 substeps unrolled)
-  trainer-scan  `trainer` with `TrainConfig.solver_loop='scan'` (the program train.py --solver-loop scan runs)
-  trainer-unrolled  `trainer` with the line search unrolled (EnvConfig.unroll_line_search)
-  trainer-ls8   `trainer` with 8 line-search steps per Newton iteration: the program `trainer`
-                was before session 11, the baseline of the 3-step default
-  scan     `agent` on an env with `EnvConfig.solver_loop='scan'` (no data-dependent loop)
-  zero-scan  `zero` on that env
 `agent - zero` is what the policy costs per rollout; `trainer - agent` what the seed vmap costs.
 """
 
 import argparse
-import dataclasses
 
 import jax
 import jax.numpy as jnp
 
-from bench.common import table, timed, trainer_on_env
+from bench.common import table, timed
 from mjx_gcrl import evaluate
 from mjx_gcrl.config import TrainConfig
-from mjx_gcrl.env import make_env
 from mjx_gcrl.trainer import Trainer, eval_keys, seed_keys
 
-VARIANTS = ('trainer', 'agent', 'zero', 'unroll', 'trainer-scan', 'scan', 'zero-scan', 'trainer-ls8',
-            'trainer-unrolled')
+VARIANTS = ('trainer', 'agent', 'zero')
 
 
 def variant_fn(name, tr, states, episodes):
@@ -38,16 +28,7 @@ def variant_fn(name, tr, states, episodes):
     keys = eval_keys(seed_keys(tr.cfg), 0)
     if name == 'trainer':
         return tr.evaluate, (states, keys)
-    if name == 'trainer-scan':
-        return Trainer(dataclasses.replace(tr.cfg, solver_loop='scan')).evaluate, (states, keys)
-    if name in ('trainer-ls8', 'trainer-unrolled'):
-        changes = dict(ls_iterations=8) if name == 'trainer-ls8' else dict(unroll_line_search=True)
-        return trainer_on_env(tr.cfg, **changes).evaluate, (states, keys)
     env = tr.env
-    if name == 'unroll':
-        env = make_env(dataclasses.replace(tr.env.cfg, unroll_substeps=True))
-    elif name.endswith('scan'):
-        env = make_env(dataclasses.replace(tr.env.cfg, solver_loop='scan'))
     run = evaluate.make_evaluate(env, episodes)
     agent = jax.tree.map(lambda x: x[0], states.agent)
 

@@ -1,18 +1,16 @@
 """The point maze's MJX solver budget: parity with the ogbench env against time per step.
 
-  python bench/bench_solver.py [--layouts medium giant] [--budgets 4:8 4:8:unrolled 4:3 4:2 3:3]
+  python bench/bench_solver.py [--layouts medium giant] [--budgets 4:8 4:3 4:2 3:3]
                                [--starts 32] [--steps 200] [--worlds 250]
 
-A budget is `iterations:ls_iterations[:unrolled]` of MJX's Newton solver (`:unrolled`: its
-line search traced unrolled, `EnvConfig.unroll_line_search`). For each one:
+A budget is `iterations:ls_iterations` of MJX's Newton solver. For each one:
 
 - parity: the ogbench env's own `step()` (C MuJoCo, OGBench's 100 / 50 solver) and our
   MJX env (float32) run from the same `--starts` states with the same random actions for
   `--steps` steps; max and median |dxy| over all of them, and how many steps hit a wall.
 - time: `--worlds` vmapped worlds (an evaluation's 5 tasks x 50 episodes) stepped
   `--steps` times with the same kind of random actions, one compiled scan; run seconds
-  per env step on this device, compile excluded; the first budget is the baseline (4 / 8,
-  the default before session 11).
+  per env step on this device, compile excluded; the first budget is the baseline (4 / 8).
 
 Under vmap MJX's line search (a scan of `ls_iterations` conditional steps) computes every
 step for every world, and its outer loop runs until the slowest world stops, so the
@@ -32,14 +30,14 @@ from mjx_gcrl.env import EnvConfig, MazeEnv
 
 def parse_budget(s):
     parts = s.split(':')
-    if len(parts) not in (2, 3) or parts[2:] not in ([], ['unrolled']):
-        raise SystemExit(f'--budgets {s}: expected iterations:ls_iterations[:unrolled]')
-    return int(parts[0]), int(parts[1]), parts[2:] == ['unrolled']
+    if len(parts) != 2:
+        raise SystemExit(f'--budgets {s}: expected iterations:ls_iterations')
+    return int(parts[0]), int(parts[1])
 
 
 def make_env(layout, budget):
-    it, ls, unroll = budget
-    return MazeEnv(EnvConfig(maze=layout, solver_iterations=it, ls_iterations=ls, unroll_line_search=unroll))
+    it, ls = budget
+    return MazeEnv(EnvConfig(maze=layout, solver_iterations=it, ls_iterations=ls))
 
 
 def rollout_fn(env):
@@ -74,7 +72,7 @@ def reference(layout, starts, acts):
 def main():
     p = argparse.ArgumentParser()
     p.add_argument('--layouts', nargs='+', default=['medium', 'giant'])
-    p.add_argument('--budgets', nargs='+', default=['4:8', '4:4', '4:3', '4:2', '3:3', '4:3:unrolled'])
+    p.add_argument('--budgets', nargs='+', default=['4:8', '4:4', '4:3', '4:2', '3:3'])
     p.add_argument('--starts', type=int, default=32)
     p.add_argument('--steps', type=int, default=200)
     p.add_argument('--worlds', type=int, default=250)
@@ -106,7 +104,7 @@ def main():
                 best = min(best, time.perf_counter() - t0)
             ms = 1e3 * best / a.steps
             base = base or ms
-            name = f'{b[0]} / {b[1]}' + (', unrolled' if b[2] else '')
+            name = f'{b[0]} / {b[1]}'
             rows.append([layout, name, *par, f'{ms:.2f}', f'{base / ms:.2f}x'])
             print(rows[-1], flush=True)
     table(f'point-maze MJX solver budget on {jax.devices()[0].device_kind}: parity with the ogbench env '

@@ -15,7 +15,7 @@ import jax
 import numpy as np
 
 from bench.common import table, train_config
-from mjx_gcrl import collect, data, fused
+from mjx_gcrl import collect, data
 from mjx_gcrl.config import TrainConfig, resolve_frozen_kernel
 from mjx_gcrl.trainer import Trainer, seed_keys
 
@@ -61,13 +61,9 @@ def main():
                    help='dtype:seeds[:unfold|:fold|:foldout][:xla|:pallas|:auto], e.g. bfloat16:8:unfold '
                         '(unfold / fold / foldout: TrainConfig.fold_norm none / weights (default) / output; '
                         'xla / pallas / auto: TrainConfig.frozen_kernel, default auto: pallas on a GPU in bfloat16)')
-    p.add_argument('--fused-tiles', default=None,
-                   help="the frozen passes' kernel tiles for :pallas configs (fused.KernelConfig.parse)")
     p.add_argument('--label', default='', help='what differs in this run (e.g. its XLA_FLAGS), for the table')
     p.add_argument('--out-name', default='bench_train.md')
     a = p.parse_args()
-    if a.fused_tiles:
-        fused.DEFAULT_KERNEL = fused.KernelConfig.parse(a.fused_tiles)
     if a.host_updates < 0:
         raise SystemExit('--host-updates must be >= 0 (0 skips the host-loop baseline)')
     path = os.path.join(a.dataset_dir, collect.file_stem(a.env) + '.npz')
@@ -111,7 +107,7 @@ def main():
                 ups = a.chunk / (time.perf_counter() - t0)
                 rows.append([agent, f'scan x{a.chunk} (compile {comp:.0f} s)',
                              dtype + f' (LayerNorm fold: {cfg.fold_norm})'
-                             + (f' (frozen passes: pallas, {a.fused_tiles or "default tiles"})'
+                             + (' (frozen passes: pallas)'
                                 if resolve_frozen_kernel(cfg) == 'pallas' else '')
                              + (' (frozen passes: interpreted kernels)' if cfg.frozen_kernel == 'interpret' else ''),
                              s, f'{ups:,.0f}',

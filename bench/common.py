@@ -154,17 +154,3 @@ def train_config(base, spec: str):
     return dataclasses.replace(base, seeds=int(seeds), dtype=dtype,
                                fold_norm=next((folds[o] for o in opts if o in folds), TrainConfig.fold_norm),
                                frozen_kernel=next((o for o in opts if o in kernels), TrainConfig.frozen_kernel))
-
-
-def trainer_on_env(cfg, **env_changes):
-    """A Trainer for cfg whose env (and so its evaluation program) has `env_changes`
-    applied to its EnvConfig; set before `evaluate` is first traced."""
-    import dataclasses
-
-    from mjx_gcrl import evaluate
-    from mjx_gcrl.env import make_env
-    from mjx_gcrl.trainer import Trainer
-    tr = Trainer(cfg)
-    tr.env = make_env(dataclasses.replace(tr.env.cfg, **env_changes))
-    tr._eval = evaluate.make_evaluate(tr.env, cfg.eval_episodes)
-    return tr

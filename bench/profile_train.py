@@ -157,17 +157,12 @@ def main():
     p.add_argument('--num-episodes', type=int, default=100, help='episodes of the in-memory dataset')
     p.add_argument('--top', type=int, default=25)
     p.add_argument('--trace-dir', default=None, help='keep the profiler trace here (default: a temporary folder)')
-    p.add_argument('--fused-tiles', default=None,
-                   help="the frozen passes' kernel tiles for the pallas option (fused.KernelConfig.parse)")
     p.add_argument('--remap', nargs=2, metavar=('KERNELS_MD', 'HLO_TXT_GZ'), default=None,
                    help='no profiling: fill the HLO column of a kernel table written by an earlier run '
                         'from the optimized HLO it saved beside it, and print it')
     a = p.parse_args()
     if a.remap:
         return remap(*a.remap)
-    if a.fused_tiles:
-        from mjx_gcrl import fused
-        fused.DEFAULT_KERNEL = fused.KernelConfig.parse(a.fused_tiles)
     out = os.environ.get('OUT') or 'bench/out'
     os.makedirs(out, exist_ok=True)
     ds = data.dataset_from_arrays(collect.collect(collect.load_recipe(a.env), num_episodes=a.num_episodes))

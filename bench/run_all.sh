@@ -3,14 +3,10 @@
 # On the device machine (after the wheel install line of ../shared/device/wheelhouse.sh):
 #   bash bench/run_all.sh            # collect, train, eval, a kernel profile of training: ~7 min on an H100
 #   bash bench/run_all.sh protocol   # the full protocol, as many updates as PROTOCOL_STEPS says (PROTOCOL_AGENTS, _SEEDS, _DTYPE)
-#   bash bench/run_all.sh eval       # evaluation split into its parts (seed vmap, policy, physics, unrolled substeps): ~5 min
+#   bash bench/run_all.sh eval       # evaluation split into its parts (seed vmap, policy, physics): ~5 min
 #   bash bench/run_all.sh ant        # ant parity (float32 matmuls), 1M ant collection, expert + oracle success
-#   bash bench/run_all.sh loops      # MJX's solver while loop against EnvConfig.solver_loop='scan': eval, collect, ant (~9 min)
-#   bash bench/run_all.sh quick      # bars 3, 1 and 2, each beside its baseline (~6 min)
-#   bash bench/run_all.sh diag       # bar 3 under both solver loops; the training kernels mapped to the HLO; training under XLA flags (~8 min)
 #   bash bench/run_all.sh fused      # bar 2: the frozen passes as fused kernels, alone and in the update, then a profile (~8 min)
 #   bash bench/run_all.sh train      # bar 2: TRAIN_CONFIGS beside the host loop, then a kernel profile (PROFILE_OPTIONS, e.g. foldout; default: the default program) (~4 min)
-#   bash bench/run_all.sh flags      # bar 2 under XLA flags (FLAG_SETS), beside the default flags and the host loop (~5 min)
 #   bash bench/run_all.sh precision  # bfloat16's float32 ends: error at trained scale and updates/s, beside OLD's program (~7 min)
 #   bash bench/run_all.sh reference  # learning parity beside the reference implementations in REF (~8 min)
 #   bash bench/run_all.sh ant-train  # HIQL beside Pi-HIQL on antmaze-large-navigate (ENV=... for another maze, e.g.
@@ -27,7 +23,7 @@ if [ "${1:-}" = precision ]; then
   # bfloat16 with float32 ends against the program before them (OLD: a directory holding that
   # program's mjx_gcrl/ and bench/): the error at trained scale, then 8 bf16 Pi-HIQL seeds' updates/s,
   # old, new, old again (~6 min)
-  old=$(cd "${OLD:-.old}" && pwd); site=$PWD/.site; cp bench/bench_precision.py "$old/bench/"
+  old=$(cd "${OLD:-.old}" && pwd); site=${SITE:-$PWD/.site}; cp bench/bench_precision.py "$old/bench/"
   nvidia-smi --query-gpu=name --format=csv,noheader
   for tree in "$old" "$PWD"; do
     tag=$([ "$tree" = "$PWD" ] && echo new || echo old)
@@ -79,46 +75,15 @@ if [ "${1:-}" = ant ]; then
   run 200 bench/bench_oracle.py --layouts large giant --episodes 50
   exit
 fi
-if [ "${1:-}" = loops ]; then
-  run 240 bench/bench_eval.py --seeds 1 --variants trainer trainer-scan zero zero-scan
-  mv "$OUT/bench_eval.md" "$OUT/bench_eval_loops.md"
-  # the same question asked of XLA instead: while loops and conditionals inside CUDA graphs
-  XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL \
-      run 90 bench/bench_eval.py --seeds 1 --variants trainer
-  run 120 bench/bench_collect.py --walls local --repeats 1 --ogbench-steps 0 --solver-loops while scan
-  run 110 bench/bench_ant.py --layouts medium --batch 1024 --walls local --steps 20 --ogbench-steps 0 \
-      --solver-loops while scan --diagnose
-  rm -f "$OUT"/*.json  # the device tool brings back 8 files at most: the .md tables and bench.log
-  exit
-fi
-if [ "${1:-}" = quick ]; then
-  # what the bars need (~7 min), each beside its baseline, tables as each step ends: bar 3
-  # beside the session-10 program (8 line-search steps) and with the line search unrolled;
-  # bar 1 likewise, with the ogbench loop; bar 2, training beside the host loop
-  run 260 bench/bench_eval.py --seeds 1 --variants trainer trainer-ls8 trainer-unrolled
-  run 150 bench/bench_collect.py --walls local --repeats 1 --ogbench-steps 5000 --solvers default 4:8 4:3:unrolled
-  timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
-  run 150 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 200 --configs bfloat16:8:unfold bfloat16:8 \
-      --dataset-dir /tmp/ds --label 'default XLA flags'
-  rm -f "$OUT"/*.json
-  exit
-fi
 if [ "${1:-}" = fused ]; then
-  # the value net's frozen passes as fused kernels: alone (FUSED_TILES, tile sizes beside
-  # XLA's program), then in the update (the default tiles, and the fastest alone when they
-  # differ) beside the default program and the host loop, then a profile (PROFILE=0: none)
+  # the value net's frozen passes as fused kernels: alone (FUSED_TILES: tile sizes beside
+  # XLA's program), then in the update beside XLA's frozen passes and the host loop, then a profile
   run 150 bench/bench_fused.py --seeds 8 --batch 1024 ${FUSED_TILES:+--tiles $FUSED_TILES}
-  best=$(python3 -c "import json; r=[x for x in json.load(open('$OUT/bench_fused.json'))['rows'] if x[0].startswith('pallas') and x[1] != '-']; print(min(r, key=lambda x: float(x[1]))[0].split()[1])" 2>/dev/null || echo 128:128:64:8:3)
-  same=$(python3 -c "from mjx_gcrl import fused; print(int(fused.KernelConfig.parse('$best') == fused.DEFAULT_KERNEL))" 2>/dev/null || echo 0)
-  echo "fastest tiles alone: $best (the default: $same)"
   timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
   run 200 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 300 \
       --configs ${TRAIN_CONFIGS:-bfloat16:8:xla bfloat16:8:pallas} --dataset-dir /tmp/ds
-  [ "$same" = 1 ] || run 120 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 0 \
-      --configs bfloat16:8:pallas --fused-tiles "$best" --dataset-dir /tmp/ds --out-name bench_train_tiles.md \
-      --label "tiles $best"
   [ "${PROFILE:-1}" = 0 ] || run 110 bench/profile_train.py --agent pi-hiql --seeds 8 --dtype bfloat16 --chunk 100 \
-      --options pallas --fused-tiles "$best" --top 400
+      --options pallas --top 400
   rm -f "$OUT"/*.json
   exit
 fi
@@ -130,36 +95,8 @@ if [ "${1:-}" = train ]; then
   rm -f "$OUT"/*.json
   exit
 fi
-if [ "${1:-}" = diag ]; then
-  # DIAG_EVAL=0 skips bar 3 (asked for alone first where machines are being taken back)
-  [ "${DIAG_EVAL:-1}" = 0 ] || { run 200 bench/bench_eval.py --seeds 1 --variants trainer trainer-scan; fold; }
-  timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
-  run 230 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 200 --configs bfloat16:8 bfloat16:8:compute bfloat16:8:flat bfloat16:8:compute:flat bfloat16:8:dots \
-      --dataset-dir /tmp/ds --label 'default XLA flags'; fold
-  run 110 bench/profile_train.py --agent pi-hiql --seeds 8 --dtype bfloat16 --chunk 100; fold
-  for flags in --xla_gpu_triton_gemm_any=true --xla_gpu_enable_triton_gemm=false --xla_gpu_enable_cublaslt=true; do
-    XLA_FLAGS=$flags run 75 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 0 \
-        --configs bfloat16:8 --dataset-dir /tmp/ds --label="$flags"; fold
-  done
-  exit
-fi
-if [ "${1:-}" = flags ]; then
-  # the default program (auto: the fused frozen passes for bfloat16) under each XLA_FLAGS set
-  # of FLAG_SETS (space-separated; ',' inside a set joins several flags), one table each,
-  # folded into tables.md
-  timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
-  run 120 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 300 --configs bfloat16:8 \
-      --dataset-dir /tmp/ds --label 'default XLA flags'; fold
-  for set in ${FLAG_SETS:---xla_gpu_triton_gemm_any=true --xla_gpu_enable_triton_gemm=false --xla_gpu_enable_cublaslt=true}; do
-    XLA_FLAGS="${set//,/ }" run 75 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 0 \
-        --configs bfloat16:8 --dataset-dir /tmp/ds --label="${set//,/ }"; fold
-  done
-  XLA_FLAGS= run 75 bench/bench_train.py --agents pi-hiql --chunk 500 --host-updates 0 --configs bfloat16:8 \
-      --dataset-dir /tmp/ds --label 'default XLA flags, again (the spread)'; fold
-  exit
-fi
 if [ "${1:-}" = eval ]; then
-  run 420 bench/bench_eval.py --seeds 1 --variants trainer agent zero unroll
+  run 420 bench/bench_eval.py --seeds 1 --variants trainer agent zero
   exit
 fi
 if [ "${1:-}" = ant-train ]; then

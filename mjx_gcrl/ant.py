@@ -157,7 +157,7 @@ class AntMazeEnv(MazeEnv):
         return jnp.concatenate([data.qpos, data.qvel])
 
     def mjx_step(self, data):
-        return physics.step(self.model, data, fixed_solver=self.fixed_solver)
+        return physics.step(self.model, data)
 
     def expert_action(self, obs, direction):
         """The trained direction-following expert (mjx_gcrl/assets/ant_expert.npz, or the file

@@ -191,20 +191,19 @@ def checksum(arrays: dict[str, np.ndarray]) -> str:
 
 
 def write_dataset(name: str, out_dir: str = DATASETS_DIR, num_episodes: int | None = None,
-                  seed: int | None = None, recipe: Recipe | None = None, log=print, devices: int = 0,
-                  solver_loop: str = 'while') -> dict:
+                  seed: int | None = None, recipe: Recipe | None = None, log=print, devices: int = 0) -> dict:
     """Generate NAME-v0.npz and NAME-v0-val.npz (+ NAME-v0.card.json) in out_dir, with the
-    episodes split over the first `devices` devices (0: all); `solver_loop`: EnvConfig's
-    (the card records the loop it resolved to, and the MJX solver budget)."""
+    episodes split over the first `devices` devices (0: all). The card records the recipe,
+    the seeds, each file's checksum and the MJX solver budget."""
     from mjx_gcrl import data  # local: data imports nothing from here, keep import order loose
 
     recipe = recipe or load_recipe(name)
     n = recipe.num_episodes if num_episodes is None else num_episodes
     seed = recipe.seed if seed is None else seed
-    env = make_env(EnvConfig(body=recipe.body, maze=recipe.maze, solver_loop=solver_loop))
+    env = make_env(EnvConfig(body=recipe.body, maze=recipe.maze))
     stem = file_stem(name)
     card = dict(name=stem, recipe=dataclasses.asdict(recipe), num_episodes=n, seed=seed, val_seed=seed + 1,
-                solver_loop=env.solver_loop, files={},
+                files={},
                 solver=dict(iterations=int(env.mj_model.opt.iterations), ls_iterations=int(env.mj_model.opt.ls_iterations)))
     t0 = time.perf_counter()
     n_val = max(1, n // 10)

@@ -77,11 +77,6 @@ class TrainConfig:
     the same kernels in Pallas' interpreter (any backend, slow: for tests); 'auto', 'pallas'
     for bfloat16 on a single NVIDIA GPU (compute capability 8.0 or more; +18% seed-updates/s
     for 8 Pi-HIQL seeds on an H100), else 'xla'. The same function and parameters."""
-    solver_loop: Literal['while', 'scan', 'auto'] = 'while'
-    """How the MJX constraint solver iterates in evaluation and dataset generation:
-    MJX's while loop, or a fixed-trip masked scan with the same results and no host round
-    trip per iteration on a GPU; 'auto': scan on a GPU, while elsewhere
-    (EnvConfig.solver_loop; see README, Physics)."""
     devices: int = 0
     """Devices the seeds are split over (0: as many visible ones as split --seeds evenly); must divide --seeds."""
     distributed: bool = False

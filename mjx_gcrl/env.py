@@ -31,7 +31,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from mjx_gcrl import mazes, physics
+from mjx_gcrl import mazes
 from mjx_gcrl.mazes import MAZE_HEIGHT, MAZE_UNIT, Maze
 
 BODIES = ('point', 'ant')
@@ -53,15 +53,6 @@ class EnvConfig:
     """Evaluation episode length in env steps (OGBench: 1000 for point and ant mazes)."""
     integrator: Literal['rk4', 'euler'] = 'rk4'
     """Physics integrator. OGBench uses RK4; Euler is faster but does not match it."""
-    unroll_substeps: bool = False
-    """Unroll the 5 physics substeps in the graph (longer compile, maybe faster on GPU)."""
-    solver_loop: Literal['while', 'scan', 'auto'] = 'while'
-    """How MJX's constraint solver iterates (RK4 only for 'scan'; 'auto': 'scan' on a GPU,
-    'while' elsewhere or with Euler, see `physics.resolve_solver_loop`). 'while': MJX's own
-    `while_loop`, which stops when every world has converged. 'scan': exactly
-    `solver_iterations` masked iterations (`physics.solve_fixed`), the same results without
-    a loop whose trip count depends on data, which a GPU runs with a device-to-host copy
-    and wait per iteration."""
     solver_iterations: int | None = None
     """Constraint solver iterations in MJX (None: the body's `mjx_solver_iterations`).
     OGBench's XML has 100 with tolerance 1e-8, which float32 never reaches: under vmap
@@ -69,11 +60,6 @@ class EnvConfig:
     ls_iterations: int | None = None
     """Line-search iterations per solver iteration in MJX (None: the body's
     `mjx_ls_iterations`; OGBench's XML has 50)."""
-    unroll_line_search: bool = False
-    """Trace MJX's line search unrolled (`physics.unrolled_line_search`): the same results,
-    less than half the GPU kernels per Newton iteration (`bench/gpu_hlo.py --program eval`):
-    2-4% faster on an H100 (evaluation 8.39 against 8.58 s, collection 5.70 against 5.95 s),
-    but 20-25% longer to compile there and 2x slower on a CPU. Off: MJX's scanned loop."""
     max_contacts: int | None = None
     """Contacts MJX keeps per env, the deepest first (MJX's max_contact_points; ant only).
     None: the body's `mjx_max_contacts`; 0: all of them."""
@@ -226,9 +212,6 @@ class MazeEnv:
     def __init__(self, cfg: EnvConfig = EnvConfig(), maze: Maze | None = None):
         self.cfg = cfg
         self.maze = maze if maze is not None else mazes.load_maze(cfg.maze)
-        # the loop this env runs: 'while' or 'scan'
-        self.solver_loop = physics.resolve_solver_loop(cfg.solver_loop, integrator=cfg.integrator)
-        self.fixed_solver = self.solver_loop == 'scan'
         if cfg.max_contacts and cfg.body == 'point':
             raise ValueError('max_contacts applies to the ant (the point has one contact per wall box)')
         self.mj_model = self.build_model()
@@ -279,18 +262,12 @@ class MazeEnv:
 
     def mjx_step(self, data):
         """One physics step (the ant's follows the C engine: mjx_gcrl/physics.py)."""
-        if self.fixed_solver:
-            return physics.step(self.model, data, fixed_solver=True)
         return mjx.step(self.model, data)
 
     def _substeps(self, data):
         # Full float32 matmuls: GPUs otherwise run float32 dots as TF32 (10-bit mantissa),
         # which puts the ant 0.28 (median) off the C engine after 20 steps on an H100.
-        with jax.default_matmul_precision('highest'), physics.unrolled_line_search(self.cfg.unroll_line_search):
-            if self.cfg.unroll_substeps:
-                for _ in range(self.frame_skip):
-                    data = self.mjx_step(data)
-                return data
+        with jax.default_matmul_precision('highest'):
             return jax.lax.fori_loop(0, self.frame_skip, lambda _, d: self.mjx_step(d), data)
 
     def expert_action(self, obs, direction):

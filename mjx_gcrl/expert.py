@@ -34,7 +34,7 @@ import json
 import os
 import sys
 import time
-from typing import Callable, Literal, Optional
+from typing import Callable, Optional
 
 import jax
 import jax.numpy as jnp
@@ -75,8 +75,6 @@ class DirectionEnvConfig:
     `AntMazeEnv.mjx_solver_iterations`, so the expert learns the physics it collects data in)."""
     ls_iterations: Optional[int] = None
     """Line-search iterations per Newton iteration (None: `AntMazeEnv.mjx_ls_iterations`)."""
-    solver_loop: Literal['while', 'scan', 'auto'] = 'while'
-    """The constraint solver's loop, as `EnvConfig.solver_loop` (same physics either way)."""
 
 
 @struct.dataclass
@@ -116,7 +114,6 @@ class DirectionEnv:
         from mjx_gcrl.ant import AntMazeEnv, build_ant_spec
         from mjx_gcrl.env import make_mjx_data, put_mjx_model
 
-        self.fixed_solver = physics.fixed_solver(cfg.solver_loop)
         self.cfg = cfg
         self.mj_model = build_ant_spec(maze=None, max_contacts=AntMazeEnv.mjx_max_contacts).compile()
         # The maze ant's MJX budget unless told otherwise (None there: the model's 100 / 50).
@@ -135,7 +132,7 @@ class DirectionEnv:
         """The maze ant's step (ctrl = action, then frame_skip steps of mjx_gcrl.physics)."""
         data = data.replace(ctrl=jnp.clip(action, -1.0, 1.0))
         with jax.default_matmul_precision('highest'):  # no TF32 on GPUs (see MazeEnv._substeps)
-            return jax.lax.fori_loop(0, self.frame_skip, lambda _, d: physics.step(self.model, d, self.fixed_solver),
+            return jax.lax.fori_loop(0, self.frame_skip, lambda _, d: physics.step(self.model, d),
                                      data)
 
     def healthy(self, qpos):

@@ -87,8 +87,6 @@ class KernelConfig:
             raise ValueError(f'kernel tiles {spec!r}: {e}') from None
 
 
-DEFAULT_KERNEL = KernelConfig()
-"""The tiles `FrozenValue` uses when given none (benchmarks set it to compare tiles)."""
 
 
 def _gelu(x, tanh=jnp.tanh):
@@ -223,9 +221,9 @@ def _compiler_params(kc: KernelConfig):
 def mlp_forward(params, x, dtype=jnp.bfloat16, kernel: KernelConfig | None = None, interpret: bool = False):
     """MLP(layer_norm=True)(x) of an `networks.MLP`'s parameters for x [N, K], as fused kernels:
     float32 [N, out]. Vmappable (over parameters and inputs). `kernel`: the tiles (None:
-    `DEFAULT_KERNEL`). `interpret`: Pallas' interpreter (any backend, slow), which the CPU
+    `KernelConfig()`). `interpret`: Pallas' interpreter (any backend, slow), which the CPU
     tests use."""
-    kernel = kernel or DEFAULT_KERNEL
+    kernel = kernel or KernelConfig()
     on_input = kernel.norm == 'input'
     tanh = plgpu.approx_tanh if kernel.tanh == 'approx' and not interpret else jnp.tanh
     (w0, b0), later = fold_mlp(params, dtype, kernel.norm)
@@ -332,7 +330,7 @@ class FrozenValue:
 
     def __init__(self, net, frozen_kernel: str = 'xla', kernel: KernelConfig | None = None):
         check_frozen_kernel(frozen_kernel, net.layer_norm, net.hidden_dims)
-        self.net, self.mode, self.kernel = net, frozen_kernel, kernel or DEFAULT_KERNEL
+        self.net, self.mode, self.kernel = net, frozen_kernel, kernel or KernelConfig()
 
     def _mlp(self, params, x):
         params, x = jax.lax.stop_gradient((params, x))  # the kernels have no derivative rules

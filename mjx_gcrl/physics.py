@@ -14,28 +14,21 @@ checks them against the C engine:
   generic convex routines, which give no contact inside the margin (only penetration)
   and other contact points; see `_sphere_box` and `_capsule_box`.
 
-`install()` registers the colliders in MJX's collision table, scoped to models that carry
-the numeric `MARKER` (`mark(spec)`; the ant's builder does): every other model keeps MJX's
-own routines, whatever was imported before it was traced. It also routes MJX's line-search
-loop through `_line_search_loop`, which is MJX's own loop except inside
-`unrolled_line_search()` (see there).
+Nothing changes at import. `mark(spec)` (the ant's builder calls it) registers the colliders
+in MJX's collision table, scoped to models that carry the numeric `MARKER`: every other
+model keeps MJX's own routines, whatever was built before it was traced.
 """
 
 from __future__ import annotations
 
-import contextlib
-import threading
-
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 from mujoco import mjx
-from mujoco.mjx._src import collision_driver, collision_primitive, scan, sensor
+from mujoco.mjx._src import collision_driver, collision_primitive, scan
 from mujoco.mjx._src import forward as mjx_forward
 from mujoco.mjx._src import math as mjx_math
-from mujoco.mjx._src import solver as mjx_solver
-from mujoco.mjx._src.types import DisableBit, GeomType, IntegratorType, JointType, SolverType
+from mujoco.mjx._src.types import GeomType, IntegratorType, JointType
 
 _RK4_A = (0.5, 0.5, 1.0)  # the classical tableau's sub-diagonal
 _RK4_B = (1.0 / 6.0, 1.0 / 3.0, 1.0 / 3.0, 1.0 / 6.0)
@@ -73,123 +66,7 @@ def _integrate_pos(m, qpos, qvel):
     return scan.flat(m, fn, 'jqv', 'q', m.jnt_type, qpos, qvel)
 
 
-# --- the constraint solver without data-dependent loops ---------------------------------------
-
-
-def solve_fixed(m, d):
-    """MJX's constraint solve (`mjx._src.solver.solve`, Newton or CG) with its `while_loop`
-    replaced by a scan of exactly `m.opt.iterations` masked iterations.
-
-    The results are those of `solve`: an iteration runs only where MJX's own stopping test
-    (iteration count, improvement, gradient) still says go on, and a finished solve's
-    context stays as it is, which is what `while_loop` under vmap does (it keeps stepping
-    until every world is done, and selects). What changes is the program: a while loop
-    whose trip count depends on data makes a GPU copy its predicate to the host and wait,
-    once per iteration; a scan of fixed length does not. The cost: every iteration is
-    computed, even after all worlds have converged."""
-    ctx_cls = mjx_solver.Context
-
-    def go_on(ctx):
-        improvement = mjx_solver._rescale(m, d, ctx.prev_cost - ctx.cost)
-        gradient = mjx_solver._rescale(m, d, mjx_math.norm(ctx.grad))
-        done = ctx.solver_niter >= m.opt.iterations
-        done |= improvement < m.opt.tolerance
-        done |= gradient < m.opt.tolerance
-        return ~done
-
-    def body(ctx):
-        ctx = mjx_solver._linesearch(m, d, ctx)
-        prev_grad, prev_mgrad = ctx.grad, ctx.Mgrad
-        ctx = mjx_solver._update_constraint(m, d, ctx)
-        ctx = mjx_solver._update_gradient(m, d, ctx)
-        if m.opt.solver == SolverType.NEWTON:
-            search = -ctx.Mgrad
-        else:  # Polak-Ribiere, as MJX
-            beta = jnp.dot(ctx.grad, ctx.Mgrad - prev_mgrad)
-            beta = jnp.maximum(0, beta / jnp.maximum(mujoco.mjMINVAL, jnp.dot(prev_grad, prev_mgrad)))
-            search = -ctx.Mgrad + beta * ctx.search
-        return ctx.replace(search=search, solver_niter=ctx.solver_niter + 1)
-
-    qacc = d.qacc_smooth
-    if not m.opt.disableflags & DisableBit.WARMSTART:
-        warm = ctx_cls.create(m, d.replace(qacc=d.qacc_warmstart), grad=False)
-        smooth = ctx_cls.create(m, d.replace(qacc=d.qacc_smooth), grad=False)
-        qacc = jnp.where(warm.cost < smooth.cost, d.qacc_warmstart, d.qacc_smooth)
-    d = d.replace(qacc=qacc)
-    ctx = ctx_cls.create(m, d)
-    if m.opt.iterations == 1:
-        ctx = body(ctx)
-    else:
-        def masked(ctx, _):
-            on = go_on(ctx)
-            return jax.tree.map(lambda new, old: jnp.where(on, new, old), body(ctx), ctx), None
-
-        ctx, _ = jax.lax.scan(masked, ctx, None, length=m.opt.iterations)
-    return d.tree_replace({'qfrc_constraint': ctx.qfrc_constraint, 'qacc': ctx.qacc,
-                           '_impl.efc_force': ctx.efc_force})
-
-
-SOLVER_LOOPS = ('while', 'scan', 'auto')
-
-
-def resolve_solver_loop(solver_loop: str, backend: str | None = None, integrator: str = 'rk4') -> str:
-    """A config's `solver_loop` -> 'while' or 'scan'; refuses unknown names, and 'scan'
-    with an integrator other than RK4 (the only one `step` runs with the fixed solver).
-
-    'auto' is 'scan' on a GPU, where MJX's while loop costs a host round trip per
-    iteration, and 'while' elsewhere (on a CPU the loop costs nothing and stops early) or
-    with Euler. `backend`: jax's default backend unless given."""
-    if solver_loop not in SOLVER_LOOPS:
-        raise ValueError(f'unknown solver_loop {solver_loop!r}; available: {", ".join(map(repr, SOLVER_LOOPS))}')
-    if solver_loop == 'scan' and integrator != 'rk4':
-        raise ValueError("solver_loop='scan' needs integrator='rk4'")
-    if solver_loop != 'auto':
-        return solver_loop
-    on_gpu = (backend or jax.default_backend()) in ('gpu', 'cuda', 'rocm')
-    return 'scan' if on_gpu and integrator == 'rk4' else 'while'
-
-
-def fixed_solver(solver_loop: str, backend: str | None = None, integrator: str = 'rk4') -> bool:
-    """A config's `solver_loop` -> the `fixed_solver` flag of `step` (see resolve_solver_loop)."""
-    return resolve_solver_loop(solver_loop, backend, integrator) == 'scan'
-
-
-def data_dependent_loops(fn, *args) -> set[str]:
-    """The primitives among 'while' and 'cond' that `fn(*args)` traces to, at any depth.
-    On a GPU each one costs a device-to-host copy and a wait per iteration (scans,
-    whose trip count is known, do not); `EnvConfig.solver_loop='scan'` removes MJX's."""
-    def walk(jaxpr):
-        names = set()
-        for e in jaxpr.eqns:
-            names.add(e.primitive.name)
-            for p in e.params.values():
-                for sub in (p if isinstance(p, (list, tuple)) else [p]):
-                    inner = getattr(sub, 'jaxpr', sub)
-                    if hasattr(inner, 'eqns'):
-                        names |= walk(inner)
-        return names
-
-    return walk(jax.make_jaxpr(fn)(*args).jaxpr) & {'while', 'cond'}
-
-
-def forward_fixed(m, d):
-    """`mjx.forward` (JAX backend) with `solve_fixed` as its constraint solver."""
-    d = mjx_forward.fwd_position(m, d)
-    d = sensor.sensor_pos(m, d)
-    d = mjx_forward.fwd_velocity(m, d)
-    d = sensor.sensor_vel(m, d)
-    d = mjx_forward.fwd_actuation(m, d)
-    d = mjx_forward.fwd_acceleration(m, d)
-    if d._impl.efc_J.size == 0:
-        return d.replace(qacc=d.qacc_smooth)
-    d = solve_fixed(m, d)
-    return sensor.sensor_acc(m, d)
-
-
-# --- integration (continued) -------------------------------------------------------------------
-
-
-def rk4(m, d, forward=mjx.forward):
+def rk4(m, d):
     """One RK4 step as MuJoCo's C engine takes it (mj_step with integrator RK4).
 
     Stage i (a = 0, 1/2, 1/2, 1) moves the positions by h a k_{i-1} and the velocities by
@@ -208,7 +85,7 @@ def rk4(m, d, forward=mjx.forward):
         dq = a * k
         qvel = d0.qvel + h * a * f
         qpos = jnp.where(first, d0.qpos, _integrate_pos(m, d0.qpos, dq))
-        d = forward(m, d.replace(qpos=qpos, qvel=qvel, act=d0.act + h * a * act_dot, time=d0.time + a * h))
+        d = mjx.forward(m, d.replace(qpos=qpos, qvel=qvel, act=d0.act + h * a * act_dot, time=d0.time + a * h))
         k = qvel.at[rot].set(dexp_inv(h * dq[rot], qvel[rot])) if len(rot) else qvel
         return (d, k, d.qacc, d.act_dot, ksum + b * k, fsum + b * d.qacc, asum + b * d.act_dot), None
 
@@ -220,14 +97,11 @@ def rk4(m, d, forward=mjx.forward):
     return mjx_forward._advance(m, d, asum, fsum, ksum)
 
 
-def step(m, d, fixed_solver: bool = False):
-    """`mjx.step` with the C engine's RK4 (other integrators: MJX's own). `fixed_solver`:
-    the constraint solver runs as `solve_fixed` (RK4 only)."""
+def step(m, d):
+    """`mjx.step` with the C engine's RK4 (other integrators: MJX's own)."""
     if m.opt.integrator != IntegratorType.RK4:
-        if fixed_solver:
-            raise ValueError('the fixed-trip constraint solver is wired into RK4 only')
         return mjx.step(m, d)
-    return rk4(m, d, forward_fixed if fixed_solver else mjx.forward)
+    return rk4(m, d)
 
 
 # --- collisions ----------------------------------------------------------------------------
@@ -402,7 +276,8 @@ MARKER = 'mjx_gcrl_c_contacts'
 
 def mark(spec):
     """Ask for the C engine's contact rules in MJX for the model of this MjSpec (a numeric
-    field; the C engine ignores it)."""
+    field; the C engine ignores it), and register them in MJX's collision table."""
+    install()
     spec.add_numeric(name=MARKER, data=[1.0])
     return spec
 
@@ -420,63 +295,12 @@ def _scoped(ours, theirs):
     return collide
 
 
-# --- the line search's loop --------------------------------------------------------------
-
-_TRACING = threading.local()
-
-
-@contextlib.contextmanager
-def unrolled_line_search(on: bool = True):
-    """Trace MJX's constraint solves inside this block with their line search unrolled.
-
-    MJX's Newton line search is a scan of `opt.ls_iterations` steps, each a `lax.cond`
-    that stops stepping once the search has converged (under vmap: a select). As a loop,
-    each step is about a dozen small kernels on a GPU that XLA cannot fuse across steps;
-    unrolled, the same steps are straight-line code, and XLA fuses neighbouring steps'
-    elementwise work (the point maze's evaluation: 1,100 instead of 2,440 kernels per
-    Newton iteration and env step at 8 line-search steps, `bench/gpu_hlo.py --program
-    eval`). The arithmetic and its order are the same, so the results are too
-    (tests/test_env.py). On an H100 it is 2-4% faster, but it compiles 20-25% longer
-    there and runs 2x slower on a CPU, so `EnvConfig.unroll_line_search` leaves it off.
-    Thread-local: a trace in another thread is not affected."""
-    before = getattr(_TRACING, 'unroll', False)
-    _TRACING.unroll = on
-    try:
-        yield
-    finally:
-        _TRACING.unroll = before
-
-
-def _line_search_loop(cond_fun, body_fun, init_val, max_iter):
-    """MJX's `solver._while_loop_scan` (at most `max_iter` steps of `body_fun` while
-    `cond_fun` holds), as MJX runs it, or unrolled inside `unrolled_line_search()`."""
-    if not getattr(_TRACING, 'unroll', False):
-        return _MJX_LINE_SEARCH_LOOP(cond_fun, body_fun, init_val, max_iter)
-
-    def step(val):
-        val = body_fun(val)
-        return val, cond_fun(val)
-
-    val, go = init_val, cond_fun(init_val)
-    for _ in range(max_iter):
-        val, go = jax.lax.cond(go, step, lambda v: (v, jnp.zeros_like(go)), val)
-    return val
-
-
-_MJX_LINE_SEARCH_LOOP = getattr(mjx_solver._while_loop_scan, 'theirs', mjx_solver._while_loop_scan)
-_line_search_loop.theirs = _MJX_LINE_SEARCH_LOOP
-
-
 def install():
-    """Register the C-engine colliders for marked models in MJX's collision table, and
-    MJX's line-search loop as `_line_search_loop` (idempotent)."""
-    mjx_solver._while_loop_scan = _line_search_loop
+    """Register the C-engine colliders for marked models in MJX's collision table
+    (idempotent; `mark` calls it)."""
     table = collision_driver._COLLISION_FUNC
     for types, ours in (((GeomType.PLANE, GeomType.CAPSULE), _plane_capsule),
                         ((GeomType.SPHERE, GeomType.BOX), _sphere_box),
                         ((GeomType.CAPSULE, GeomType.BOX), _capsule_box)):
         theirs = getattr(table[types], 'theirs', table[types])
         table[types] = _scoped(ours, theirs)
-
-
-install()

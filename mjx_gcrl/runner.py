@@ -84,8 +84,7 @@ def ensure_dataset(cfg: TrainConfig, log=print) -> str:
             raise FileNotFoundError(f'{path} not found; with several hosts generate it first (python collect.py '
                                     f'--dataset {cfg.env} --out-dir {cfg.dataset_dir}) where every host can read it')
         log(f'{path} not found: generating it with MJX (collect.py --dataset {cfg.env})')
-        collect.write_dataset(cfg.env, cfg.dataset_dir, num_episodes=cfg.num_episodes, log=log, devices=cfg.devices,
-                              solver_loop=cfg.solver_loop)
+        collect.write_dataset(cfg.env, cfg.dataset_dir, num_episodes=cfg.num_episodes, log=log, devices=cfg.devices)
     return path
 
 

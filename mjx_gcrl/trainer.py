@@ -59,7 +59,7 @@ class Trainer:
         self.cfg = config.check(cfg)
         body, maze, _ = config.parse_env_name(cfg.env)
         self.recipe = collect.load_recipe(cfg.env)
-        self.env = make_env(EnvConfig(body=body, maze=maze, solver_loop=cfg.solver_loop, **(
+        self.env = make_env(EnvConfig(body=body, maze=maze, **(
             {} if cfg.eval_episode_length is None else dict(episode_length=cfg.eval_episode_length))))
         self.agent_cfg, self.sampler_cfg = config.presets(cfg)
         self.obs_dim = obs_dim or self.env.obs_dim

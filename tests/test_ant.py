@@ -331,23 +331,3 @@ def test_teleport_moves_the_torso_only():
     np.testing.assert_array_equal(env._teleport(far, jax.random.PRNGKey(3)).qpos, far.qpos)
 
 
-def test_fixed_trip_solver_equals_mjx_solve(tiny_env):
-    """physics.forward_fixed (EnvConfig.solver_loop='scan') gives MJX's forward dynamics
-    bit for bit from near-wall states with random controls (contacts active, worlds that
-    converge after different iteration counts), and its program holds no while loop or
-    conditional; mjx.forward's does."""
-    env = tiny_env
-    rng = np.random.default_rng(3)
-    qpos, qvel, _ = ant.near_wall_starts(env.maze, env.mj_model.qpos0, rng, 8, offset=(1.2, 1.6))
-    d0 = physics.mjx.make_data(env.model)
-    data = jax.vmap(lambda q, v, u: env._place_walls(d0.replace(qpos=q, qvel=v, ctrl=u)))(
-        jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32),
-        jnp.asarray(rng.uniform(-1, 1, (8, 8)), jnp.float32))
-    ours = jax.vmap(lambda d: physics.forward_fixed(env.model, d))
-    theirs = jax.vmap(lambda d: mjx.forward(env.model, d))
-    a, b = jax.jit(ours)(data), jax.jit(theirs)(data)
-    assert (np.asarray(b._impl.efc_force) != 0).any(axis=-1).mean() >= 0.5  # contacts push
-    np.testing.assert_array_equal(np.asarray(a.qacc), np.asarray(b.qacc))
-    np.testing.assert_array_equal(np.asarray(a._impl.efc_force), np.asarray(b._impl.efc_force))
-    assert physics.data_dependent_loops(ours, data) == set()
-    assert 'while' in physics.data_dependent_loops(theirs, data)

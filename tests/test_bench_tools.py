@@ -1,7 +1,6 @@
-"""The HLO accounting behind bench/gpu_hlo.py and bench/profile_train.py, on hand-written HLO."""
+"""The HLO accounting behind bench/profile_train.py, on hand-written HLO, and bench config specs."""
 
 from bench.common import hlo_index
-from bench.gpu_hlo import computations, loop_body_kernels, nbytes, step_cost
 
 MODULE = '''HloModule m
 
@@ -36,23 +35,7 @@ ENTRY %main (x: (s32[], f32[4])) -> (s32[], f32[4]) {
 '''
 
 
-def test_nbytes_reads_arrays_and_tuples():
-    assert nbytes('f32[8,512]{1,0}') == 8 * 512 * 4
-    assert nbytes('(bf16[2,3], pred[], s32[5])') == 12 + 1 + 20
-
-
-def test_step_cost_counts_known_trips_and_data_dependent_loops():
-    comps = computations(MODULE)
-    assert {'cond_known', 'body_known', 'cond_data', 'body_data', 'main'} <= set(comps)
-    # the data-dependent loop's body: 2 kernels + its known-trip loop of 3 x (1 body + 1 cond)
-    assert step_cost(MODULE, 'body_data') == (8, 0, 0)
-    # main: 2 kernels of its own; the data-dependent loop adds (8 + 1 cond) per trip and one predicate copy
-    assert step_cost(MODULE, 'main') == (2, 9, 1)
-
-
-def test_loop_body_kernels_and_kernel_names():
-    rows = loop_body_kernels(MODULE)  # the largest loop body: body_data (the fusion and the gemm)
-    assert sorted(r[1] for r in rows) == ['a', 'b']
+def test_kernel_names():
     index = hlo_index(MODULE)
     # a GPU trace names the kernel of fusion instruction `x.8` as `x_8`
     assert index['input_add_reduce_fusion_8'] is index['input_add_reduce_fusion.8']

@@ -89,9 +89,7 @@ def test_every_antmaze_dataset_has_a_card():
 
 def test_tiny_antmaze_dataset_round_trips_and_the_expert_moves(tmp_path):
     """The ant collector with the shipped expert in the loop (noise 0.2): OGBench's layout and
-    loader, obs = concat(qpos, qvel) of the state before the step, and the expert walks.
-    Collected with the fixed-trip solver loop (its physics equals MJX's loop bit for bit,
-    tests/test_ant.py), which the card records."""
+    loader, obs = concat(qpos, qvel) of the state before the step, and the expert walks."""
     import dataclasses
 
     from mjx_gcrl import expert
@@ -99,10 +97,9 @@ def test_tiny_antmaze_dataset_round_trips_and_the_expert_moves(tmp_path):
         pytest.skip('no shipped ant expert')
     recipe = dataclasses.replace(collect.load_recipe('antmaze-tiny-navigate'), episode_steps=61)
     card = collect.write_dataset('antmaze-tiny-navigate', str(tmp_path), num_episodes=8, recipe=recipe,
-                                 log=lambda *_: None, solver_loop='scan')
-    assert card['solver_loop'] == 'scan'
+                                 log=lambda *_: None)
     with open(os.path.join(str(tmp_path), 'antmaze-tiny-navigate-v0.card.json')) as f:
-        assert json.load(f)['solver_loop'] == 'scan'
+        assert json.load(f)['solver'] == card['solver'] == dict(iterations=8, ls_iterations=4)
     stem = os.path.join(str(tmp_path), 'antmaze-tiny-navigate-v0')
     raw = data.load_npz(stem + '.npz')
     assert raw['observations'].shape == (8 * 61, 29) and raw['actions'].shape == (8 * 61, 8)

@@ -7,7 +7,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_gcrl import mazes, physics
+from mjx_gcrl import mazes
 from mjx_gcrl.env import EnvConfig, MazeEnv, _ring_table, build_mj_model
 
 
@@ -178,13 +178,12 @@ def test_only_agent_pairs_are_collision_candidates(walls):
     assert d.ncon == 3  # floor + 2 walls
 
 
-@pytest.mark.parametrize('name,loop', [('medium', 'while'), ('medium', 'scan')])
-def test_mjx_parity_with_ogbench_env(name, loop):
+@pytest.mark.parametrize('name', ['medium'])
+def test_mjx_parity_with_ogbench_env(name):
     """MJX (float32) vs the ogbench env's own step() from the same states with the same
-    actions: max |dxy| < 1e-3 over 200 steps, with wall contacts; with MJX's solver loop
-    and with the fixed-trip one (EnvConfig.solver_loop, which also takes physics.rk4)."""
+    actions: max |dxy| < 1e-3 over 200 steps, with wall contacts."""
     ref = _ogbench_env(name)
-    env = MazeEnv(EnvConfig(maze=name, solver_loop=loop))
+    env = MazeEnv(EnvConfig(maze=name))
     n, steps = 8, 200
     rng = np.random.default_rng(0)
     starts = env.maze.ij_to_xy(env.maze.free_ij[rng.integers(env.maze.num_free, size=n)]) + rng.uniform(-1.5, 1.5, (n, 2))
@@ -205,38 +204,3 @@ def test_mjx_parity_with_ogbench_env(name, loop):
     assert worst < 2e-4, worst  # measured 3.7e-5 (medium), 5.0e-5 (giant); the issue asks < 1e-3
 
 
-def test_unrolled_line_search_gives_the_same_trajectories():
-    """EnvConfig.unroll_line_search traces MJX's line search unrolled: the same arithmetic,
-    so the same trajectories (walls hit), and the same program again once the block ends."""
-    # 2 line-search steps keep the unrolled program small to compile; the equality holds at any budget
-    envs = [MazeEnv(EnvConfig(maze='tiny', ls_iterations=2, unroll_line_search=u)) for u in (False, True)]
-    rng = np.random.default_rng(1)
-    starts = envs[0].maze.ij_to_xy(envs[0].maze.free_ij[rng.integers(envs[0].maze.num_free, size=4)])
-    acts = np.clip(rng.normal(0, 1, (4, 30, 2)) + rng.normal(0, 1, (4, 1, 2)), -1, 1).astype(np.float32)
-
-    def rollout(env):
-        return jax.jit(jax.vmap(env.physics_rollout))(jnp.asarray(starts, jnp.float32), jnp.asarray(acts))
-
-    rolled, unrolled = (np.asarray(rollout(e)) for e in envs)
-    moved = np.abs(np.diff(rolled, axis=1)).max(-1)
-    assert (moved < 0.2 * np.abs(acts[:, 1:]).max(-1) - 1e-3).any(), 'the test trajectories must hit walls'
-    np.testing.assert_allclose(unrolled, rolled, atol=1e-6, rtol=0)
-    # the patched loop is MJX's own outside the block
-    lowered = [jax.jit(lambda d, e=e: e.physics(d, jnp.ones(2))).lower(e._init_data(jax.random.PRNGKey(0))).as_text()
-               for e in envs]
-    assert lowered[0].count('while') > lowered[1].count('while')
-    assert not physics._TRACING.__dict__.get('unroll', False)
-
-
-def test_solver_loop_is_checked():
-    with pytest.raises(ValueError, match="solver_loop='scan' needs integrator='rk4'"):
-        MazeEnv(EnvConfig(maze='tiny', integrator='euler', solver_loop='scan'))
-    with pytest.raises(ValueError, match="unknown solver_loop 'fast'; available: 'while', 'scan', 'auto'"):
-        MazeEnv(EnvConfig(maze='tiny', solver_loop='fast'))
-    # 'auto': the fixed-trip scan where a GPU would pay a round trip per iteration, MJX's loop elsewhere
-    assert physics.resolve_solver_loop('auto', backend='gpu') == 'scan'
-    assert physics.resolve_solver_loop('auto', backend='cpu') == 'while'
-    assert physics.resolve_solver_loop('while', backend='gpu') == 'while'
-    env = MazeEnv(EnvConfig(maze='tiny', solver_loop='auto'))
-    assert (env.solver_loop, env.fixed_solver) == (('scan', True) if jax.default_backend() == 'gpu' else ('while', False))
-    assert MazeEnv(EnvConfig(maze='tiny', integrator='euler', solver_loop='auto')).solver_loop == 'while'

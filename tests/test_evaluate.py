@@ -53,22 +53,3 @@ def test_first_arrival_counts_and_later_steps_change_nothing():
         jax.random.PRNGKey(0))
     np.testing.assert_allclose(np.asarray(short['per_task']), [1.0, 0.0, 0.0])
     np.testing.assert_allclose(np.asarray(short['steps']), [3.0, 10.0, 10.0])
-
-
-def test_scan_solver_evaluation_has_no_data_dependent_loop():
-    """With solver_loop='scan', the whole evaluation program train.py runs (resets, the
-    Pi-HIQL policy, 1000 steps of physics) traces to scans only: no while loop or
-    conditional, each of which a GPU runs with a host round trip. With MJX's loop it has
-    both. Traced only, nothing compiles."""
-    from mjx_gcrl import physics
-    from mjx_gcrl.config import TrainConfig
-    from mjx_gcrl.trainer import Trainer, eval_keys, seed_keys
-
-    found = {}
-    for loop in ('while', 'scan'):
-        cfg = TrainConfig(env='pointmaze-tiny-navigate', agent='pi-hiql', eval_episodes=2, hidden_dims=(8,),
-                          progress=False, solver_loop=loop)
-        tr = Trainer(cfg)
-        states = jax.eval_shape(lambda: tr.init(seed_keys(cfg), None))
-        found[loop] = physics.data_dependent_loops(tr._evaluate, states, eval_keys(seed_keys(cfg), 0))
-    assert found == {'while': {'while', 'cond'}, 'scan': set()}, found

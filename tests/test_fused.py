@@ -79,10 +79,10 @@ def test_frozen_kernel_refusals():
 
 
 def test_kernel_specs_parse_and_refuse():
-    """`--fused-tiles` specs: the GELU's tanh.approx unless ':exact' is asked for; malformed
+    """Kernel tile specs (bench_fused.py --tiles): the GELU's tanh.approx unless ':exact' is asked for; malformed
     specs are refused with the expected form."""
     assert fused.KernelConfig.parse('64:128:32:4:2') == fused.KernelConfig(64, 128, 32, 4, 2, 'output', 'approx')
-    assert fused.KernelConfig.parse('128:128:64:8:3') == fused.DEFAULT_KERNEL
+    assert fused.KernelConfig.parse('128:128:64:8:3') == fused.KernelConfig()
     assert fused.KernelConfig.parse('128:128:64:8:3:input:exact').tanh == 'exact'
     for bad, why in [('128:128', 'expected block_m:block_n'), ('a:128:64:8:3', 'kernel tiles'),
                      ('128:128:64:8:3:diag', "norm must be 'output' or 'input'"),
