@@ -29,7 +29,7 @@ import numpy as np
 from mujoco import mjx
 
 from bench.common import ogbench_locomaze, table, timed
-from mjx_gcrl import ant, mazes
+from mjx_gcrl.env import ant, mazes
 from mjx_gcrl.env import EnvConfig, make_env
 
 

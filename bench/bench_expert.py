@@ -15,7 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from bench.common import table, timed
-from mjx_gcrl import expert
+from mjx_gcrl.expert import direction
+from mjx_gcrl.expert import policy as expert_policy
 
 # name -> (expert weight, Gaussian noise std, uniform random actions)
 POLICIES = {
@@ -34,8 +35,8 @@ def make_run(env, policy, steps):
 
         def body(s, k):
             k1, k2 = jax.random.split(k)
-            a = w * policy(s.obs[:-2], s.obs[-2:]) + noise * jax.random.normal(k1, (expert.ACT_DIM,))
-            a = a + uniform * jax.random.uniform(k2, (expert.ACT_DIM,), minval=-1.0, maxval=1.0)
+            a = w * policy(s.obs[:-2], s.obs[-2:]) + noise * jax.random.normal(k1, (direction.ACT_DIM,))
+            a = a + uniform * jax.random.uniform(k2, (direction.ACT_DIM,), minval=-1.0, maxval=1.0)
             s = env.step(s, jnp.clip(a, -1.0, 1.0))
             return s, (s.metrics['speed'], s.terminated)
 
@@ -54,10 +55,10 @@ def main():
                    help="train: the solver budget the expert was trained with; model: the model's own 100 / 50")
     p.add_argument('--policies', nargs='+', default=list(POLICIES), choices=list(POLICIES))
     a = p.parse_args()
-    policy = expert.load_expert(a.expert)
-    card = expert.load_expert_file(a.expert)[3]
-    trained = expert.DirectionEnvConfig(**{k: v for k, v in card.get('env', {}).items()
-                                           if k in {f.name for f in dataclasses.fields(expert.DirectionEnvConfig)}})
+    policy = expert_policy.load_expert(a.expert)
+    card = expert_policy.load_expert_file(a.expert)[3]
+    trained = direction.DirectionEnvConfig(**{k: v for k, v in card.get('env', {}).items()
+                                           if k in {f.name for f in dataclasses.fields(direction.DirectionEnvConfig)}})
     keys = jax.random.split(jax.random.PRNGKey(0), a.envs)
     rows = []
     for physics in a.physics:
@@ -66,7 +67,7 @@ def main():
                                   ls_iterations=solver.get('ls_iterations'))
         if physics == 'model':
             cfg = dataclasses.replace(cfg, solver_iterations=100, ls_iterations=50)
-        env = expert.DirectionEnv(cfg)
+        env = direction.DirectionEnv(cfg)
         label = f'{physics} ({env.mj_model.opt.iterations}/{env.mj_model.opt.ls_iterations} iterations)'
         run = make_run(env, policy, a.steps)
         for i, name in enumerate(a.policies):

@@ -1,4 +1,4 @@
-"""The value net's frozen passes alone: XLA's program against the fused kernels (`mjx_gcrl.fused`).
+"""The value net's frozen passes alone: XLA's program against the fused kernels (`mjx_gcrl.agents.fused`).
 
 The shapes of one Pi-HIQL update's actor pass (`HIQLAgent.actor_value_pass`): phi on 5 x B
 (state, goal) pairs and both value heads on 4 x B, for S vmapped seeds, in the compute dtype.
@@ -15,8 +15,8 @@ import jax
 import jax.numpy as jnp
 
 from bench.common import table
-from mjx_gcrl import fused
-from mjx_gcrl.networks import GCValue
+from mjx_gcrl.agents import fused
+from mjx_gcrl.agents.networks import GCValue
 
 
 def main():

@@ -19,8 +19,8 @@ import numpy as np
 import optax
 
 from bench.common import table
-from mjx_gcrl.fused import FrozenValue
-from mjx_gcrl.networks import GCValue
+from mjx_gcrl.agents.fused import FrozenValue
+from mjx_gcrl.agents.networks import GCValue
 
 
 def fit(hidden, rep_dim, steps, batch=1024):

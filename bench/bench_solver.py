@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from bench.common import ogbench_locomaze, table
-from mjx_gcrl.env import EnvConfig, MazeEnv
+from mjx_gcrl.env import EnvConfig, PointMazeEnv
 
 
 def parse_budget(s):
@@ -37,7 +37,7 @@ def parse_budget(s):
 
 def make_env(layout, budget):
     it, ls = budget
-    return MazeEnv(EnvConfig(maze=layout, solver_iterations=it, ls_iterations=ls))
+    return PointMazeEnv(EnvConfig(maze=layout, solver_iterations=it, ls_iterations=ls))
 
 
 def rollout_fn(env):

@@ -12,14 +12,17 @@ import hashlib
 import json
 import os
 import time
-from typing import Literal
+from typing import Callable, Literal
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_gcrl import mazes, sharding
-from mjx_gcrl.env import EnvConfig, MazeEnv, make_env
+from mjx_gcrl import data, sharding
+from mjx_gcrl.env import EnvConfig, MazeEnv, make_env, mazes
+from mjx_gcrl.expert import expert_for
+
+Expert = Callable[[jax.Array, jax.Array], jax.Array]  # expert(obs, direction) -> action
 
 DATASETS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'datasets')
 KINDS = ('navigate', 'stitch', 'explore')
@@ -96,10 +99,13 @@ def _goal_cell(key, recipe: Recipe, t: mazes.MazeTables, start_cell):
     return jax.random.categorical(key, jnp.where(t.vertex, 0.0, -jnp.inf))
 
 
-def make_collect_episodes(env: MazeEnv, recipe: Recipe):
-    """Returns episodes(keys [E]) -> dict of [E, T, ...] arrays; pure, jittable."""
+def make_collect_episodes(env: MazeEnv, recipe: Recipe, expert: Expert | None = None):
+    """Returns episodes(keys [E]) -> dict of [E, T, ...] arrays; pure, jittable. `expert(obs,
+    direction) -> action` moves the body along the oracle's direction (default: the body's,
+    `mjx_gcrl.expert.expert_for`)."""
     recipe.check()
     t = env.tables
+    expert = expert or expert_for(env.cfg.body)
 
     def episode(key):
         k_start, k_goal, k_noise_s, k_noise_g, k_reset, k_run = jax.random.split(key, 6)
@@ -121,7 +127,7 @@ def make_collect_episodes(env: MazeEnv, recipe: Recipe):
             else:
                 sub = mazes.oracle_subgoal(t, xy, goal_cell)
                 direction = (sub - xy) / (jnp.linalg.norm(sub - xy) + 1e-6)
-            action = env.expert_action(state.obs, direction)
+            action = expert(state.obs, direction)
             action = jnp.clip(action + recipe.noise * jax.random.normal(k_act, action.shape), -1.0, 1.0)
             rec = dict(observations=state.obs, actions=action, qpos=state.data.qpos, qvel=state.data.qvel)
             state = env.step(state, action)
@@ -139,11 +145,11 @@ def make_collect_episodes(env: MazeEnv, recipe: Recipe):
     return jax.vmap(episode)
 
 
-def make_collect(env: MazeEnv, recipe: Recipe, mesh):
+def make_collect(env: MazeEnv, recipe: Recipe, mesh, expert: Expert | None = None):
     """Returns episodes(keys [E]) -> dict of [E', T, ...] arrays with the episode axis split
     over `mesh`; pure, call inside jit. E' is E padded to a multiple of the mesh size (the
     last key repeated): episodes E: are the padding, for the caller to drop."""
-    episodes = make_collect_episodes(env, recipe)
+    episodes = make_collect_episodes(env, recipe, expert)
 
     def run(keys):
         keys = sharding.constrain_spread(sharding.pad_leading(keys, mesh.size), mesh)
@@ -195,8 +201,6 @@ def write_dataset(name: str, out_dir: str = DATASETS_DIR, num_episodes: int | No
     """Generate NAME-v0.npz and NAME-v0-val.npz (+ NAME-v0.card.json) in out_dir, with the
     episodes split over the first `devices` devices (0: all). The card records the recipe,
     the seeds, each file's checksum and the MJX solver budget."""
-    from mjx_gcrl import data  # local: data imports nothing from here, keep import order loose
-
     recipe = recipe or load_recipe(name)
     n = recipe.num_episodes if num_episodes is None else num_episodes
     seed = recipe.seed if seed is None else seed

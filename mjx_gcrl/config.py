@@ -6,6 +6,10 @@ import dataclasses
 import json
 from typing import Literal, Optional
 
+import jax
+
+from mjx_gcrl import agents, collect, sharding
+from mjx_gcrl.agents import fused
 from mjx_gcrl.data import SamplerConfig
 
 
@@ -73,7 +77,7 @@ class TrainConfig:
     frozen_kernel: Literal['auto', 'xla', 'pallas', 'interpret'] = 'auto'
     """How the value net's passes that no gradient goes through run (the target net's, and the
     one the actors' AWR weights read): 'xla', the flax modules; 'pallas', fused Pallas kernels,
-    one per hidden layer, with the LayerNorms folded in (a GPU; `mjx_gcrl.fused`); 'interpret',
+    one per hidden layer, with the LayerNorms folded in (a GPU; `mjx_gcrl.agents.fused`); 'interpret',
     the same kernels in Pallas' interpreter (any backend, slow: for tests); 'auto', 'pallas'
     for bfloat16 on a single NVIDIA GPU (compute capability 8.0 or more; +18% seed-updates/s
     for 8 Pi-HIQL seeds on an H100), else 'xla'. The same function and parameters."""
@@ -97,8 +101,6 @@ def parse_env_name(name: str) -> tuple[str, str, str]:
 
 def check(cfg: TrainConfig) -> TrainConfig:
     """Refuse impossible configs before anything compiles."""
-    from mjx_gcrl import agents, collect, sharding
-
     if cfg.agent not in agents.AGENTS:
         raise ValueError(f'unknown agent {cfg.agent!r}; available: {", ".join(sorted(agents.AGENTS))}')
     names = collect.dataset_names()
@@ -127,7 +129,6 @@ def check(cfg: TrainConfig) -> TrainConfig:
 def _triton_gpu() -> bool:
     """An NVIDIA GPU of compute capability 8.0 or more (Triton's bfloat16 matmuls), the
     kind the fused kernels were measured on."""
-    import jax
     if jax.default_backend() != 'gpu':
         return False
     cc = getattr(jax.devices()[0], 'compute_capability', None)  # CUDA devices only, e.g. '9.0'
@@ -143,12 +144,8 @@ def resolve_frozen_kernel(cfg: TrainConfig) -> str:
 
     XLA's partitioner cannot split a Pallas call over a mesh (it would gather every seed onto
     every device), so 'pallas' is refused for a run over several devices."""
-    import jax
-
-    from mjx_gcrl import sharding
     devices = sharding.mesh_size(cfg.devices, cfg.seeds)
     if cfg.frozen_kernel == 'auto':
-        from mjx_gcrl import fused
         widths = fused.triton_widths(cfg.hidden_dims or (512,))  # None: the presets' 512s
         return 'pallas' if cfg.dtype == 'bfloat16' and widths and _triton_gpu() and devices == 1 else 'xla'
     if cfg.frozen_kernel == 'pallas' and not _triton_gpu():
@@ -168,8 +165,6 @@ def chunk_steps(cfg: TrainConfig) -> int:
 def presets(cfg: TrainConfig):
     """OGBench's per-dataset flags -> (agent config, sampler config). The only place derived
     hyper-parameters are computed."""
-    from mjx_gcrl import agents
-
     body, maze, kind = parse_env_name(cfg.env)
     is_hiql = cfg.agent.endswith('hiql')
     discount = cfg.discount or (0.995 if maze == 'giant' or body == 'humanoid' else 0.99)

@@ -8,7 +8,8 @@ import jax
 import jax.numpy as jnp
 
 from mjx_gcrl import sharding
-from mjx_gcrl.env import MazeEnv
+from mjx_gcrl.env import MazeEnv, mazes
+from mjx_gcrl.expert import expert_for
 
 # policy(obs [d], goal_obs [d], key) -> action [a]
 Policy = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
@@ -54,10 +55,11 @@ def make_evaluate(env: MazeEnv, num_episodes: int, episode_length: int | None = 
     return run
 
 
-def oracle_policy(env: MazeEnv):
-    """The BFS oracle with the dataset expert: walks toward the subgoal cell of the goal's
-    cell (the goal itself once in its cell); for checks and the expert's success bar."""
-    from mjx_gcrl import mazes
+def oracle_policy(env: MazeEnv, expert=None):
+    """The BFS oracle with the dataset expert (default: the body's, `expert_for`): walks
+    toward the subgoal cell of the goal's cell (the goal itself once in its cell); for
+    checks and the expert's success bar."""
+    expert = expert or expert_for(env.cfg.body)
 
     def policy(obs, goal_obs, key):
         del key
@@ -66,6 +68,6 @@ def oracle_policy(env: MazeEnv):
         here = mazes.cell_of(env.tables, obs[:2]) == goal_cell
         sub = jnp.where(here, goal_obs[:2], sub)
         d = sub - obs[:2]
-        return env.expert_action(obs, d / (jnp.linalg.norm(d) + 1e-6))
+        return expert(obs, d / (jnp.linalg.norm(d) + 1e-6))
 
     return policy

@@ -10,7 +10,7 @@ import os
 import jax
 import numpy as np
 
-from mjx_gcrl import config, data, sharding
+from mjx_gcrl import config, data, plots, sharding
 from mjx_gcrl.checkpoint import Checkpoints
 from mjx_gcrl.runner import atomic_write, ensure_dataset, summarize
 from mjx_gcrl.trainer import eval_keys, seed_keys, trainer_for
@@ -40,7 +40,6 @@ def evaluate_run(run_dir: str, eval_episodes: int | None = None, step: int | Non
                  ogbench: bool = False, value_maps: bool = False) -> dict:
     cfg, tr, states, step, keys = restore_run(run_dir, eval_episodes, step)
     if value_maps:
-        from mjx_gcrl import plots
         if tr.obs_dim != 2:
             raise ValueError('--value-maps draws V over xy, so it needs a point maze (2-d observations)')
         agent = jax.tree.map(lambda x: x[0], states.agent)

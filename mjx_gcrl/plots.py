@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_gcrl.mazes import MAZE_UNIT, OFFSET, Maze
+from mjx_gcrl.env.mazes import MAZE_UNIT, OFFSET, Maze
 
 
 def grid_xy(maze: Maze, per_cell: int = 8) -> tuple[np.ndarray, np.ndarray]:

@@ -21,7 +21,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from mjx_gcrl import agents, collect, config, data, eikonal, evaluate, sharding
+from mjx_gcrl import agents, collect, config, data, evaluate, sharding
+from mjx_gcrl.agents import eikonal
 from mjx_gcrl.config import TrainConfig
 from mjx_gcrl.env import EnvConfig, make_env
 

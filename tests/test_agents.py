@@ -9,7 +9,7 @@ import pytest
 
 from mjx_gcrl.agents import AGENTS, GCIVLAgent, HIQLAgent, agent_config, make_agent
 from mjx_gcrl.agents import common
-from mjx_gcrl.networks import Gaussian, GCValue
+from mjx_gcrl.agents.networks import Gaussian, GCValue
 
 OBS, ACT, B = 4, 2, 16
 TINY = dict(actor_hidden_dims=(16,), value_hidden_dims=(16,))
@@ -322,7 +322,8 @@ def test_shared_value_forward_equals_separate_terms(name, variant, obstacle):
     (also at the obstacle term's wall points) come from the per-head reverse pass; loss and
     gradients must equal the plain sum of separately computed terms (value loss with its own
     pass, actor losses, eikonal_loss with jax.jacrev's input gradients)."""
-    from mjx_gcrl import eikonal, mazes
+    from mjx_gcrl.agents import eikonal
+    from mjx_gcrl.env import mazes
     cfg = agent_config(name, eikonal={'variant': variant, 'obstacle': obstacle}, **TINY)
     batch = make_batch(jax.random.PRNGKey(6))
     geometry = None
@@ -355,8 +356,8 @@ def test_shared_value_forward_equals_separate_terms(name, variant, obstacle):
 def test_value_and_state_gradients_equal_jacrev(rep_dim):
     """The per-head reverse pass gives V and grad_s V exactly as jax.jacrev over the heads,
     with and without the goal representation phi; and so do their parameter gradients."""
-    from mjx_gcrl import eikonal
-    from mjx_gcrl.networks import GCValue, value_and_state_gradients
+    from mjx_gcrl.agents import eikonal
+    from mjx_gcrl.agents.networks import GCValue, value_and_state_gradients
     net = GCValue((16, 16), rep_dim=rep_dim)
     batch = make_batch(jax.random.PRNGKey(8))
     s, g = batch['observations'], batch['value_goals']

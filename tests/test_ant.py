@@ -1,6 +1,6 @@
 """Ant maze: the MjSpec model against the `ogbench` package's antmaze env (C MuJoCo), MJX
 (float32) against the C engine, OGBench's reset procedure, reset/step under jit, and the
-C-engine contact rules of mjx_gcrl/physics.py.
+C-engine contact rules of mjx_gcrl/env/physics.py.
 
 Two compiled programs (reset, step) on the tiny maze, each used by one test."""
 
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from mjx_gcrl import ant, mazes, physics
+from mjx_gcrl.env import ant, mazes, physics
 from mjx_gcrl.env import EnvConfig, make_env
 
 WALLS = ('cells', 'local', 'near')

@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_gcrl import collect, data, mazes
+from mjx_gcrl import collect, data
+from mjx_gcrl.env import mazes
 
 
 def test_files_cards_and_ogbench_loader(tiny_dataset_dir):
@@ -92,8 +93,8 @@ def test_tiny_antmaze_dataset_round_trips_and_the_expert_moves(tmp_path):
     loader, obs = concat(qpos, qvel) of the state before the step, and the expert walks."""
     import dataclasses
 
-    from mjx_gcrl import expert
-    if not os.path.isfile(expert.ASSET_PATH):
+    from mjx_gcrl.expert import policy as expert_policy
+    if not os.path.isfile(expert_policy.ASSET_PATH):
         pytest.skip('no shipped ant expert')
     recipe = dataclasses.replace(collect.load_recipe('antmaze-tiny-navigate'), episode_steps=61)
     card = collect.write_dataset('antmaze-tiny-navigate', str(tmp_path), num_episodes=8, recipe=recipe,

@@ -5,10 +5,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_gcrl import eikonal
-from mjx_gcrl.eikonal import EikonalConfig, make_geometry
-from mjx_gcrl.mazes import parse_maze, xy_to_ij
-from mjx_gcrl.networks import GCValue
+from mjx_gcrl.agents import eikonal
+from mjx_gcrl.agents.eikonal import EikonalConfig, make_geometry
+from mjx_gcrl.env.mazes import parse_maze, xy_to_ij
+from mjx_gcrl.agents.networks import GCValue
 
 speed = jax.jit(eikonal.speed, static_argnums=0)
 
@@ -218,7 +218,7 @@ def test_hjb_variant_sign_and_value():
 
 def test_geometry_inside_jit_equals_the_eager_one():
     """make_train builds the geometry inside its program (traced observations, chunked map)."""
-    from mjx_gcrl import mazes as _mazes
+    from mjx_gcrl.env import mazes as _mazes
 
     maze = _mazes.load_maze('medium')
     rng = np.random.default_rng(0)

@@ -7,13 +7,15 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_gcrl import mazes
-from mjx_gcrl.env import EnvConfig, MazeEnv, _ring_table, build_mj_model
+from mjx_gcrl.env import mazes
+from mjx_gcrl.env import EnvConfig, PointMazeEnv
+from mjx_gcrl.env.maze import _ring_table
+from mjx_gcrl.env.point import build_point_model
 
 
 @pytest.fixture(scope='module')
 def teleport_env():
-    return MazeEnv(EnvConfig(maze='teleport'))
+    return PointMazeEnv(EnvConfig(maze='teleport'))
 
 
 @pytest.fixture(scope='module')
@@ -69,7 +71,7 @@ def test_teleport_step_matches_ogbench():
     ends just outside the trigger radius (1.5) does not jump. The exit is uniform over the
     three outbound teleports."""
     ref = _ogbench_env('teleport')
-    env = MazeEnv(EnvConfig(maze='teleport'))
+    env = PointMazeEnv(EnvConfig(maze='teleport'))
     m = env.maze
     inbound = np.asarray(m.ij_to_xy(m.teleport_in[0]))   # (20, 12): a vertical corridor
     outs = np.asarray(m.ij_to_xy(m.teleport_out))
@@ -128,9 +130,9 @@ def test_model_matches_ogbench_on_every_layout_c_engine(name):
     """Our MjSpec model with the 8 local wall boxes, stepped by MuJoCo's C engine, against
     OGBench's XML with one box per wall cell: identical trajectories, walls hit included."""
     maze = mazes.load_maze(name)
-    ours = build_mj_model(EnvConfig(maze=name, walls='local'), maze)
+    ours = build_point_model(EnvConfig(maze=name, walls='local'), maze)
     if name in ('arena', 'tiny'):  # not in ogbench's registry: use our per-cell model as the reference
-        ref = build_mj_model(EnvConfig(maze=name, walls='cells'), maze)
+        ref = build_point_model(EnvConfig(maze=name, walls='cells'), maze)
     else:
         ref = _ogbench_env(name).model
     ring = _ring_table(maze)
@@ -161,7 +163,7 @@ def test_only_agent_pairs_are_collision_candidates(walls):
     walls never pair with each other or the floor (mocap walls are separate bodies, so
     the contype/conaffinity bits must exclude that), which keeps 'local' at 8 + 1 pairs."""
     maze = mazes.load_maze('medium')
-    m = build_mj_model(EnvConfig(maze='medium', walls=walls), maze)
+    m = build_point_model(EnvConfig(maze='medium', walls=walls), maze)
     body = m.geom('pointbody').id
     pairs = [(i, j) for i in range(m.ngeom) for j in range(i + 1, m.ngeom)
              if m.geom_bodyid[i] != m.geom_bodyid[j]
@@ -183,7 +185,7 @@ def test_mjx_parity_with_ogbench_env(name):
     """MJX (float32) vs the ogbench env's own step() from the same states with the same
     actions: max |dxy| < 1e-3 over 200 steps, with wall contacts."""
     ref = _ogbench_env(name)
-    env = MazeEnv(EnvConfig(maze=name))
+    env = PointMazeEnv(EnvConfig(maze=name))
     n, steps = 8, 200
     rng = np.random.default_rng(0)
     starts = env.maze.ij_to_xy(env.maze.free_ij[rng.integers(env.maze.num_free, size=n)]) + rng.uniform(-1.5, 1.5, (n, 2))

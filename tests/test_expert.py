@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 from flax import struct
 
-from mjx_gcrl import expert, ppo
+from mjx_gcrl.expert import direction, ppo
+from mjx_gcrl.expert import policy as expert_policy
+from mjx_gcrl.expert import train as expert_train
 
 # --- PPO pieces, by hand ------------------------------------------------------------------
 
@@ -91,14 +93,14 @@ class _Toy:
     def reset(self, key):
         k1, k2 = jax.random.split(key)
         z = jnp.zeros(())
-        d = expert.random_direction(k1)
+        d = direction.random_direction(k1)
         return _ToyState(obs=d, reward=z, terminated=z > 1, truncated=z > 1, final_obs=d, metrics=dict(r=z),
                          key=k2, t=jnp.zeros((), jnp.int32))
 
     def step(self, s, a):
         k1, k2 = jax.random.split(s.key)
         r = jnp.dot(a, s.obs)
-        d = expert.random_direction(k1)
+        d = direction.random_direction(k1)
         return _ToyState(obs=d, reward=r, terminated=jnp.zeros((), bool), truncated=(s.t + 1) % 10 == 0,
                          final_obs=d, metrics=dict(r=r), key=k2, t=s.t + 1)
 
@@ -138,15 +140,15 @@ T, EVERY = 50, 25
 
 
 def _rollouts():
-    env = expert.DirectionEnv(expert.DirectionEnvConfig(healthy_reward=0.0, ctrl_cost=0.0, direction_every=EVERY))
-    shipped = os.path.isfile(expert.ASSET_PATH)
+    env = direction.DirectionEnv(direction.DirectionEnvConfig(healthy_reward=0.0, ctrl_cost=0.0, direction_every=EVERY))
+    shipped = os.path.isfile(expert_policy.ASSET_PATH)
     if shipped:
-        params, mean, std, card = expert.load_expert_file()
-        net = ppo.TanhGaussianPolicy(tuple(card['policy_hidden']), expert.ACT_DIM, card['min_std'])
+        params, mean, std, card = expert_policy.load_expert_file()
+        net = ppo.TanhGaussianPolicy(tuple(card['policy_hidden']), direction.ACT_DIM, card['min_std'])
     else:  # an untrained policy: the env checks still run
-        net = ppo.TanhGaussianPolicy((8,), expert.ACT_DIM)
-        params = net.init(jax.random.PRNGKey(0), jnp.zeros((1, expert.OBS_DIM)))['params']
-        mean, std = jnp.zeros(expert.OBS_DIM), jnp.ones(expert.OBS_DIM)
+        net = ppo.TanhGaussianPolicy((8,), direction.ACT_DIM)
+        params = net.init(jax.random.PRNGKey(0), jnp.zeros((1, direction.OBS_DIM)))['params']
+        mean, std = jnp.zeros(direction.OBS_DIM), jnp.ones(direction.OBS_DIM)
 
     def run(s, w, acts):
         def body(s, a):
@@ -163,7 +165,7 @@ def _rollouts():
     qpos = s.data.qpos.at[3:6, 3:7].set(flip)
     s = s.replace(data=s.data.replace(qpos=qpos))
     w = jnp.repeat(jnp.array([0.0, 0.0, 1.0]), 3)  # scenario 0: random actions; 2: the expert
-    acts = jax.random.uniform(jax.random.PRNGKey(1), (9, T, expert.ACT_DIM), minval=-1, maxval=1)
+    acts = jax.random.uniform(jax.random.PRNGKey(1), (9, T, direction.ACT_DIM), minval=-1, maxval=1)
     acts = acts * jnp.repeat(jnp.array([1.0, 0.0, 0.0]), 3)[:, None, None]
     out = jax.jit(jax.vmap(run))(s, w, acts)
     out = {k: np.asarray(v) for k, v in out.items()}
@@ -211,7 +213,7 @@ def test_unhealthy_ant_resets(rollouts):
 
 def test_shipped_expert_walks_along_the_direction(rollouts):
     if not rollouts['shipped']:
-        pytest.skip(f'{expert.ASSET_PATH} is not trained yet (python -m mjx_gcrl.expert on a GPU)')
+        pytest.skip(f'{expert_policy.ASSET_PATH} is not trained yet (python -m mjx_gcrl.expert on a GPU)')
     r = {k: v[6:] for k, v in rollouts.items() if v.ndim}  # the expert, deterministic
     assert not r['terminated'].any(), 'the expert fell over'
     along = np.einsum('etk,etk->et', r['xy1'] - r['xy0'], r['dir'])
@@ -220,23 +222,23 @@ def test_shipped_expert_walks_along_the_direction(rollouts):
 
 
 def test_expert_file_round_trip(tmp_path):
-    net = ppo.TanhGaussianPolicy((16,), expert.ACT_DIM)
-    params = net.init(jax.random.PRNGKey(0), jnp.zeros((1, expert.OBS_DIM)))['params']
-    norm = ppo.Normalizer.create(expert.OBS_DIM).update(jax.random.normal(jax.random.PRNGKey(1), (10, expert.OBS_DIM)))
+    net = ppo.TanhGaussianPolicy((16,), direction.ACT_DIM)
+    params = net.init(jax.random.PRNGKey(0), jnp.zeros((1, direction.OBS_DIM)))['params']
+    norm = ppo.Normalizer.create(direction.OBS_DIM).update(jax.random.normal(jax.random.PRNGKey(1), (10, direction.OBS_DIM)))
     path = str(tmp_path / 'e.npz')
-    expert.save_expert(path, params, norm, dict(policy_hidden=[16], min_std=1e-3, normalize_obs=True))
-    policy = expert.load_expert(path)
-    x = jax.random.normal(jax.random.PRNGKey(2), (5, expert.OBS_DIM))
+    expert_policy.save_expert(path, params, norm, dict(policy_hidden=[16], min_std=1e-3, normalize_obs=True))
+    policy = expert_policy.load_expert(path)
+    x = jax.random.normal(jax.random.PRNGKey(2), (5, direction.OBS_DIM))
     want = jnp.tanh(net.apply({'params': params}, norm.apply(x))[0])
     np.testing.assert_allclose(jax.jit(policy)(x[:, :-2], x[:, -2:]), want, rtol=1e-5, atol=1e-6)
     assert os.listdir(tmp_path) == ['e.npz']
     with pytest.raises(FileNotFoundError, match='python -m mjx_gcrl.expert'):
-        expert.load_expert(str(tmp_path / 'missing.npz'))
+        expert_policy.load_expert(str(tmp_path / 'missing.npz'))
 
 
 def test_cli_help_lists_every_field(capsys):
     with pytest.raises(SystemExit):
-        expert.main(['--help'])
+        expert_train.main(['--help'])
     text = capsys.readouterr().out
     for f in ('--out', '--time-budget-s', '--env.direction-every', '--ppo.num-envs', '--ppo.entropy-coef'):
         assert f in text
@@ -245,46 +247,46 @@ def test_cli_help_lists_every_field(capsys):
 def test_train_writes_atomically_and_resumes(tmp_path):
     # env_steps=0: no PPO iteration runs (nothing to compile but the resets); the writing,
     # the card and the resume path are what is checked here.
-    cfg = expert.ExpertTrainConfig(out=str(tmp_path), env_steps=0,
+    cfg = expert_train.ExpertTrainConfig(out=str(tmp_path), env_steps=0,
                                    ppo=ppo.PPOConfig(num_envs=2, unroll_length=2, num_minibatches=1,
                                                      policy_hidden=(8,), value_hidden=(8,)))
     logs = []
-    expert.train(cfg, log=logs.append)
+    expert_train.train(cfg, log=logs.append)
     assert sorted(os.listdir(tmp_path)) == ['ant_expert.npz', 'ppo_state.msgpack']
-    card = expert.load_expert_file(str(tmp_path / 'ant_expert.npz'))[3]
+    card = expert_policy.load_expert_file(str(tmp_path / 'ant_expert.npz'))[3]
     assert card['policy_hidden'] == [8] and card['env']['direction_every'] == 100 and card['env_steps'] == 0
-    expert.train(cfg, log=logs.append)
+    expert_train.train(cfg, log=logs.append)
     assert any(s.startswith('resumed from') for s in logs)
 
 
 def test_maze_finetune_runs_from_the_shipped_policy_and_resumes(tmp_path):
     """The C-engine maze fine-tuner: starts from a policy file alone, writes a loadable
     expert with its fine-tune card, and a second run continues from its own state."""
-    if not os.path.isfile(expert.ASSET_PATH):
+    if not os.path.isfile(expert_policy.ASSET_PATH):
         pytest.skip('no shipped ant expert')
-    from mjx_gcrl import expert_maze
+    from mjx_gcrl.expert import maze_finetune
 
-    cfg = expert_maze.MazeFinetuneConfig(init=os.path.dirname(expert.ASSET_PATH), out=str(tmp_path), mazes=('tiny',),
+    cfg = maze_finetune.MazeFinetuneConfig(init=os.path.dirname(expert_policy.ASSET_PATH), out=str(tmp_path), mazes=('tiny',),
                                          num_envs=4, unroll_length=8, num_minibatches=2, update_epochs=1,
                                          iterations=2, save_every_s=1e9)
     logs = []
-    m = expert_maze.finetune(cfg, log=logs.append)
+    m = maze_finetune.finetune(cfg, log=logs.append)
     assert 'fresh value net' in logs[0] and np.isfinite(m['policy_loss']) and m['env/speed'] > 0.0
-    _, _, _, card = expert.load_expert_file(str(tmp_path / 'ant_expert.npz'))
+    _, _, _, card = expert_policy.load_expert_file(str(tmp_path / 'ant_expert.npz'))
     assert card['finetune']['iterations'] == 2 and card['finetune']['env_steps'] == 64
-    policy = expert.load_expert(str(tmp_path / 'ant_expert.npz'))
+    policy = expert_policy.load_expert(str(tmp_path / 'ant_expert.npz'))
     assert policy(jnp.zeros(27), jnp.array([1.0, 0.0])).shape == (8,)
     logs.clear()
-    expert_maze.finetune(dataclasses.replace(cfg, iterations=1), log=logs.append)
+    maze_finetune.finetune(dataclasses.replace(cfg, iterations=1), log=logs.append)
     assert logs[0].startswith('continuing') and 'ppo_state.msgpack' in logs[0]
     rows = open(tmp_path / 'progress.csv').read().strip().splitlines()
     assert len(rows) == 1 + 3  # header + 2 + 1 iterations
 
 
 def test_c_maze_rewards_speed_along_the_direction():
-    from mjx_gcrl import expert_maze
+    from mjx_gcrl.expert import maze_finetune
 
-    env = expert_maze.CMazes(('tiny',), 2, 1000, expert.DirectionEnvConfig(), np.random.default_rng(0))
+    env = maze_finetune.CMazes(('tiny',), 2, 1000, direction.DirectionEnvConfig(), np.random.default_rng(0))
     d = env.directions()
     assert np.allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-4)
     xy0 = np.stack([x.qpos[:2].copy() for x in env.data])

@@ -1,12 +1,12 @@
-"""The fused frozen passes of the value net (`mjx_gcrl.fused`), in Pallas' interpreter on the CPU."""
+"""The fused frozen passes of the value net (`mjx_gcrl.agents.fused`), in Pallas' interpreter on the CPU."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_gcrl import fused
-from mjx_gcrl.networks import MLP, GCValue
+from mjx_gcrl.agents import fused
+from mjx_gcrl.agents.networks import MLP, GCValue
 
 
 def _perturb_norms(params, key):

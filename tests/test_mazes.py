@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_gcrl import mazes
+from mjx_gcrl.env import mazes
 
 LAYOUTS = ['arena', 'medium', 'large', 'giant', 'teleport', 'tiny']
 

@@ -7,8 +7,8 @@ import optax
 import pytest
 
 from mjx_gcrl import agents
-from mjx_gcrl.fused import FrozenValue
-from mjx_gcrl.networks import GCValue
+from mjx_gcrl.agents.fused import FrozenValue
+from mjx_gcrl.agents.networks import GCValue
 
 
 TRAINED = (256, 256)
@@ -106,7 +106,7 @@ def test_folded_layer_norm_is_the_same_network():
     float32 the same values, input gradients and second-order parameter gradients (the
     Eikonal term's) to rounding; in bfloat16 no further from float32 than the unfolded
     network."""
-    from mjx_gcrl.networks import GCValue, value_and_state_gradients
+    from mjx_gcrl.agents.networks import GCValue, value_and_state_gradients
     s, g = (jax.random.normal(k, (64, 2)) for k in jax.random.split(jax.random.PRNGKey(0)))
 
     def run(dtype, fold, p=None):

@@ -82,7 +82,7 @@ def _four_devices(dataset_dir: str) -> dict:
     """Runs in the subprocess with 4 host devices."""
 
     from mjx_gcrl import collect, data, evaluate
-    from mjx_gcrl.env import EnvConfig, MazeEnv
+    from mjx_gcrl.env import EnvConfig, PointMazeEnv
     from mjx_gcrl.trainer import Trainer, eval_keys, seed_keys
 
     assert jax.device_count() == N_DEV, jax.devices()
@@ -140,7 +140,7 @@ def _four_devices(dataset_dir: str) -> dict:
         return real_to_host(tree)
     collect.sharding.to_host = spy
     recipe = collect.load_recipe('pointmaze-tiny-navigate')
-    train, val = collect.collect(recipe, MazeEnv(EnvConfig(body='point', maze='tiny')), 40, val_episodes=4,
+    train, val = collect.collect(recipe, PointMazeEnv(EnvConfig(body='point', maze='tiny')), 40, val_episodes=4,
                                  mesh=sharding.make_mesh(3))
     collect.sharding.to_host = real_to_host
     stem = os.path.join(dataset_dir, 'pointmaze-tiny-navigate-v0')

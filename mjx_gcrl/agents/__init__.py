@@ -10,7 +10,7 @@ import dataclasses
 
 from mjx_gcrl.agents.gcivl import GCIVLAgent, GCIVLConfig
 from mjx_gcrl.agents.hiql import HIQLAgent, HIQLConfig
-from mjx_gcrl.eikonal import EikonalConfig
+from mjx_gcrl.agents.eikonal import EikonalConfig
 
 _PI = EikonalConfig(weight=1.0, speed='constant')
 

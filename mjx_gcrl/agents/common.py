@@ -11,9 +11,9 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mjx_gcrl import eikonal
-from mjx_gcrl.eikonal import EikonalConfig
-from mjx_gcrl.networks import value_and_state_gradients
+from mjx_gcrl.agents import eikonal
+from mjx_gcrl.agents.eikonal import EikonalConfig
+from mjx_gcrl.agents.networks import value_and_state_gradients
 
 ADV_WEIGHT_CLIP = 100.0
 

@@ -19,11 +19,11 @@ import flax
 import jax
 import jax.numpy as jnp
 
-from mjx_gcrl import eikonal, fused
+from mjx_gcrl.agents import eikonal, fused
 from mjx_gcrl.agents.common import (actor_info, apply_gradients, awr_loss, awr_weights, ivl_value_loss,
                                     online_value_and_eikonal, optimizer, polyak, prefixed, trainable)
-from mjx_gcrl.eikonal import EikonalConfig, SpeedGeometry
-from mjx_gcrl.networks import GCActor, GCValue, check_fold_norm
+from mjx_gcrl.agents.eikonal import EikonalConfig, SpeedGeometry
+from mjx_gcrl.agents.networks import GCActor, GCValue, check_fold_norm
 
 
 @dataclasses.dataclass(frozen=True)

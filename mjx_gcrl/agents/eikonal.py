@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_gcrl.mazes import MAZE_UNIT, wall_distance
+from mjx_gcrl.env.mazes import MAZE_UNIT, wall_distance
 
 SPEEDS = ('constant', 'linear', 'exponential')
 VARIANTS = ('eikonal', 'hjb')

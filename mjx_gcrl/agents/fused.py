@@ -38,7 +38,7 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
-from mjx_gcrl.networks import GCValue, LengthNormalize, _out_dtype
+from mjx_gcrl.agents.networks import GCValue, LengthNormalize, _out_dtype
 
 EPS = 1e-6  # networks.LayerNorm's and flax's LayerNorm epsilon
 _SQRT_2_OVER_PI = math.sqrt(2.0 / math.pi)

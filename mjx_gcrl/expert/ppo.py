@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from mjx_gcrl.networks import MLP, default_init
+from mjx_gcrl.agents.networks import MLP, default_init
 
 
 @dataclasses.dataclass(frozen=True)

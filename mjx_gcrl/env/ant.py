@@ -7,12 +7,12 @@ start pose is OGBench's: gymnasium's MujocoEnv resets to the model's qpos0 (tors
 0.75, joints at 0, outside the ankles' 30-70 deg range), not to the XML's unused
 "init_qpos" numeric (z 0.55, ankles at +-1 rad).
 
-MJX runs the ant with mjx_gcrl/physics.py: MuJoCo C's RK4 for rotations and its contact
+MJX runs the ant with env/physics.py: MuJoCo C's RK4 for rotations and its contact
 rules for plane-capsule, capsule-box and sphere-box, so that MJX (float64) follows the
 C engine to ~1e-14 and float32 differs only by rounding, amplified by the ant's chaotic
 contacts.
 
-Walls (`EnvConfig.walls`, see mjx_gcrl/env.py). Every point of the ant lies within
+Walls (`EnvConfig.walls`, see env/maze.py). Every point of the ant lies within
 ANT_REACH = 1.21 of the torso centre whatever its joint angles (hip capsule 0.28 + leg
 0.28 + ankle 0.57 + radius 0.08), 1.23 with the contact margin (0.02, see below), so:
 - "local" (default: 8 boxes on the neighbours of the torso's cell) is exact while the
@@ -35,9 +35,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_gcrl import physics
-from mjx_gcrl.env import EnvConfig, MazeEnv, add_floor, add_walls, mocap_wall_pos, mocap_wall_table
-from mjx_gcrl.mazes import Maze
+from mjx_gcrl.env import physics
+from mjx_gcrl.env.maze import EnvConfig, MazeEnv, add_floor, add_walls, mocap_wall_pos, mocap_wall_table
+from mjx_gcrl.env.mazes import Maze
 
 ANT_REACH = 0.2 * 2 ** 0.5 * 4 + 0.08  # hip aux + leg + 2x ankle lengths, plus the capsule radius
 INIT_Z = 0.75
@@ -158,13 +158,6 @@ class AntMazeEnv(MazeEnv):
 
     def mjx_step(self, data):
         return physics.step(self.model, data)
-
-    def expert_action(self, obs, direction):
-        """The trained direction-following expert (mjx_gcrl/assets/ant_expert.npz, or the file
-        MJX_GCRL_ANT_EXPERT names): it sees the observation without xy and the direction."""
-        from mjx_gcrl import expert  # expert.py builds on this module
-
-        return expert.cached_expert()(obs[..., 2:], direction)
 
     def physics(self, data, action):
         """ctrl = action, then frame_skip physics steps (walls placed from the torso's cell)."""

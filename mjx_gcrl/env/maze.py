@@ -1,6 +1,6 @@
-"""The maze environment in MJX: static structure on the object, pure reset/step over State.
+"""What every maze env shares in MJX: static structure on the object, pure reset/step over State.
 
-The model is built with `mujoco.MjSpec` from the layout (no XML files). Walls come in
+Each body's model is built with `mujoco.MjSpec` from the layout (no XML files). Walls come in
 four forms, selected by `EnvConfig.walls`:
 
 - "cells": one box per wall cell, as OGBench's XML has it (the reference geometry);
@@ -13,10 +13,10 @@ four forms, selected by `EnvConfig.walls`:
 - "near": 3 mocap boxes on the neighbours next to the quadrant of the cell the agent
   is in (the side neighbour in x, in y, and the diagonal between them). Exact while the
   agent's reach (its extent around qpos[:2] plus how far it moves in one env step) stays
-  below half a cell (2): the point's is 0.7 + 0.28; the ant's see mjx_gcrl/ant.py.
+  below half a cell (2): the point's is 0.7 + 0.28; the ant's see env/ant.py.
 
-The point body lives here; the ant (mjx_gcrl/ant.py) reuses the floor, walls, State and
-reset/step of `MazeEnv` and replaces the model, observation and physics step.
+A body (env/point.py, env/ant.py) subclasses `MazeEnv` with its model, observation and
+physics step; the floor, walls, State and reset/step are shared.
 """
 
 from __future__ import annotations
@@ -31,10 +31,9 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from mjx_gcrl import mazes
-from mjx_gcrl.mazes import MAZE_HEIGHT, MAZE_UNIT, Maze
+from mjx_gcrl.env import mazes
+from mjx_gcrl.env.mazes import MAZE_HEIGHT, MAZE_UNIT, Maze
 
-BODIES = ('point', 'ant')
 WALLS = ('cells', 'merged', 'local', 'near')
 _PARK = np.array([0.0, 0.0, -50.0])  # where a "local" wall box waits when its cell is free
 
@@ -43,8 +42,8 @@ _PARK = np.array([0.0, 0.0, -50.0])  # where a "local" wall box waits when its c
 class EnvConfig:
     """Which environment to build."""
 
-    body: Literal['point', 'ant'] = 'point'
-    """Agent body: OGBench's point mass or its ant (mjx_gcrl/ant.py); use `make_env(cfg)`."""
+    body: str = 'point'
+    """Agent body: 'point' (OGBench's point mass) or 'ant' (env.BODIES); use `env.make_env(cfg)`."""
     maze: str = 'medium'
     """Layout name: a file envs/<maze>.txt."""
     walls: Literal['cells', 'merged', 'local', 'near'] = 'local'
@@ -162,58 +161,23 @@ def _set_contact(g, contact):
         setattr(g, k, v)
 
 
-def build_mj_model(cfg: EnvConfig, maze: Maze) -> mujoco.MjModel:
-    """The point maze model (the ant's is mjx_gcrl.ant.build_ant_spec)."""
-    if cfg.body != 'point':
-        raise ValueError(f'build_mj_model builds the point maze, not {cfg.body!r}; use make_env(cfg)')
-    spec = mujoco.MjSpec()
-    spec.compiler.inertiafromgeom = True
-    spec.option.timestep = 0.02
-    spec.option.integrator = (mujoco.mjtIntegrator.mjINT_RK4 if cfg.integrator == 'rk4'
-                              else mujoco.mjtIntegrator.mjINT_EULER)
-    add_floor(spec, maze)
-    _build_point(spec)
-    add_walls(spec, maze, cfg.walls)
-    return spec.compile()
-
-
-def _build_point(spec):
-    # OGBench point.xml: sphere r 0.7 at z 0.7, density 100, two unlimited slide joints.
-    torso = spec.worldbody.add_body(name='torso')
-    g = torso.add_geom(name='pointbody', type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.7, 0, 0], pos=[0, 0, 0.7])
-    g.density, g.condim, g.friction = 100.0, 3, [1.0, 0.5, 0.5]
-    g.contype, g.conaffinity = 3, 0
-    for name, axis in (('ballx', [1, 0, 0]), ('bally', [0, 1, 0])):
-        torso.add_joint(name=name, type=mujoco.mjtJoint.mjJNT_SLIDE, axis=axis)
-    for name in ('ballx', 'bally'):
-        a = spec.add_actuator(name=name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
-        a.ctrlrange, a.ctrllimited = [-1, 1], True
-
-
 class MazeEnv:
-    """A point maze in MJX. Holds only static structure; `reset` and `step` are pure.
-
-    Subclasses (the ant) replace `build_model`, `get_obs` and `physics`; walls, reset,
-    teleport and success are shared."""
+    """What every body's maze env shares: OGBench's locomaze rules (reset procedure, start
+    and goal noise, walls, teleports, success). Holds only static structure; `reset` and
+    `step` are pure. A body (env/point.py, env/ant.py) supplies `build_model`, `get_obs`,
+    `physics` and its action size and MJX solver budget."""
 
     frame_skip = 5
-    act_dim = 2
+    act_dim: int
     success_radius = 1.0
     num_random_reset_steps = 5
-    # Solver budget of the MJX model. For the point, 4 Newton iterations with 3 line-search
-    # steps give the same trajectories as OGBench's 100 / 50 and as 4 / 8 (max |dxy| against
-    # the ogbench env over 32 x 200 steps: 1.0e-4 on medium, 1.2e-4 on giant, for 8, 4 and 3
-    # line-search steps alike; 2 steps: 2.1e-3 on medium; `bench/bench_solver.py`). Under
-    # vmap every line-search step runs for every world, so 3 instead of 8 halves the GPU
-    # kernels of each Newton iteration. The C-engine model keeps OGBench's settings.
-    mjx_solver_iterations: int | None = 4
-    mjx_ls_iterations: int | None = 3
+    # MJX solver budget (None: the model's own); each body sets its own
+    mjx_solver_iterations: int | None = None
+    mjx_ls_iterations: int | None = None
 
     def __init__(self, cfg: EnvConfig = EnvConfig(), maze: Maze | None = None):
         self.cfg = cfg
         self.maze = maze if maze is not None else mazes.load_maze(cfg.maze)
-        if cfg.max_contacts and cfg.body == 'point':
-            raise ValueError('max_contacts applies to the ant (the point has one contact per wall box)')
         self.mj_model = self.build_model()
         self.model = put_mjx_model(
             self.mj_model,
@@ -231,16 +195,20 @@ class MazeEnv:
             self._wall_table = jnp.asarray(mocap_wall_table(m, cfg.walls), jnp.float32)
 
     def build_model(self) -> mujoco.MjModel:
-        return build_mj_model(self.cfg, self.maze)
+        raise NotImplementedError
+
+    def get_obs(self, data):
+        raise NotImplementedError
+
+    def physics(self, data, action):
+        """One env step of the body's physics from `data` under `action`."""
+        raise NotImplementedError
 
     @property
     def name(self):
         return env_name(self.cfg.body, self.maze.name)
 
     # --- pieces -----------------------------------------------------------------------
-
-    def get_obs(self, data):
-        return data.qpos
 
     def noise_xy(self, key, xy):
         """OGBench's start/goal noise: U(-1, 1) * maze_unit / 4 on each axis."""
@@ -261,7 +229,7 @@ class MazeEnv:
         return data.replace(mocap_pos=mocap_wall_pos(self._wall_table, data.qpos[:2]))
 
     def mjx_step(self, data):
-        """One physics step (the ant's follows the C engine: mjx_gcrl/physics.py)."""
+        """One physics step (the ant's follows the C engine: env/physics.py)."""
         return mjx.step(self.model, data)
 
     def _substeps(self, data):
@@ -269,19 +237,6 @@ class MazeEnv:
         # which puts the ant 0.28 (median) off the C engine after 20 steps on an H100.
         with jax.default_matmul_precision('highest'):
             return jax.lax.fori_loop(0, self.frame_skip, lambda _, d: self.mjx_step(d), data)
-
-    def expert_action(self, obs, direction):
-        """The dataset expert's action for a commanded unit xy direction (before noise).
-        The point mass moves along the direction itself."""
-        del obs
-        return direction
-
-    def physics(self, data, action):
-        """OGBench's point step rule: qpos += 0.2 a, qvel = 0, then frame_skip physics steps."""
-        # Local walls are placed from the cell the step starts in (see the module docstring).
-        data = self._place_walls(data)
-        data = data.replace(qpos=data.qpos + 0.2 * jnp.clip(action, -1.0, 1.0), qvel=jnp.zeros_like(data.qvel))
-        return self._substeps(data)
 
     def set_xy(self, data, xy):
         return data.replace(qpos=data.qpos.at[:2].set(xy))
@@ -345,16 +300,6 @@ class MazeEnv:
         data = self._teleport(data, k_tele)
         return state.replace(data=data, obs=obs, key=key, t=state.t + 1, success=success,
                              done=state.done | success)
-
-
-def make_env(cfg: EnvConfig = EnvConfig(), maze: Maze | None = None) -> MazeEnv:
-    """The env for `cfg.body`."""
-    if cfg.body == 'point':
-        return MazeEnv(cfg, maze)
-    if cfg.body == 'ant':
-        from mjx_gcrl.ant import AntMazeEnv  # ant.py builds on this module
-        return AntMazeEnv(cfg, maze)
-    raise ValueError(f'unknown body {cfg.body!r}; available: {", ".join(BODIES)}')
 
 
 def _ring_table(maze: Maze) -> np.ndarray:

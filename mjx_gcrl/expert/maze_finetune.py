@@ -1,6 +1,6 @@
 """Fine-tune the ant expert in the mazes themselves, with MuJoCo's C engine on the CPU.
 
-The open-floor expert (mjx_gcrl/expert.py) never meets a wall while it trains, and in the
+The open-floor expert (mjx_gcrl/expert/) never meets a wall while it trains, and in the
 mazes it flips over when it runs into one. This continues its PPO run (the same networks,
 optimiser state and observation statistics, from `ppo_state.msgpack`) on the maze ant,
 commanded by the BFS oracle exactly as the dataset collector commands it:
@@ -13,7 +13,7 @@ commanded by the BFS oracle exactly as the dataset collector commands it:
 - physics: the C-engine model of build_ant_spec (OGBench's solver settings, per-cell walls),
   stepped from Python, which on a CPU is ~10x faster than MJX.
 
-  python -m mjx_gcrl.expert_maze --init DIR --out DIR2 --time-budget-s 1800
+  python -m mjx_gcrl.expert.maze_finetune --init DIR --out DIR2 --time-budget-s 1800
 
 DIR holds the PPO run to continue (ppo_state.msgpack + ant_expert.npz, as written by
 `python -m mjx_gcrl.expert`), or only an ant_expert.npz (then a fresh value net starts
@@ -36,9 +36,12 @@ import mujoco
 import numpy as np
 from flax import serialization
 
-from mjx_gcrl import mazes
-from mjx_gcrl.expert import DirectionEnv, DirectionEnvConfig, _resume_blob, log_progress, write_run
-from mjx_gcrl.ppo import PPO, PPOConfig, Transition
+from mjx_gcrl.env import mazes
+from mjx_gcrl.env.ant import build_ant_spec
+from mjx_gcrl.expert.direction import DirectionEnv, DirectionEnvConfig
+from mjx_gcrl.expert.policy import load_expert_file
+from mjx_gcrl.expert.ppo import PPO, Normalizer, PPOConfig, Transition
+from mjx_gcrl.expert.train import _resume_blob, log_progress, write_run
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,8 +72,6 @@ class CMazes:
     """`n` C-engine ant mazes stepped in lock step; numpy in and out."""
 
     def __init__(self, layouts, n, episode_length, env_cfg: DirectionEnvConfig, rng):
-        from mjx_gcrl.ant import build_ant_spec
-
         self.cfg, self.rng, self.T = env_cfg, rng, episode_length
         maze_list = [mazes.load_maze(m) for m in layouts]
         self.tables = [mazes.tables(m) for m in maze_list]
@@ -151,9 +152,6 @@ class CMazes:
 
 
 def _blob_from_policy(ppo: PPO, path: str, seed: int) -> dict:
-    from mjx_gcrl.expert import load_expert_file
-    from mjx_gcrl.ppo import Normalizer
-
     policy, mean, std, card = load_expert_file(path)
     x = jnp.zeros((1, ppo.env.obs_dim))
     value = ppo.value.init(jax.random.PRNGKey(seed), x)['params']

@@ -1,0 +1,160 @@
+"""The open-floor task the ant's locomotion expert learns: walk along a commanded xy direction.
+
+`DirectionEnv`: one ant on the open floor of `env.ant.build_ant_spec(maze=None)`, stepped
+like the maze's ant (`mjx_gcrl.env.physics`: the C engine's RK4 and contact rules):
+- observation: concat(qpos[2:], qvel, direction) = 13 + 14 + 2 = 29, i.e. the maze env's
+  observation without its xy, plus the commanded unit direction;
+- action: the 8 motor controls in [-1, 1] (the policy emits tanh(.));
+- reward = speed + healthy_reward * healthy - ctrl_cost * |a|^2, where speed is the torso's
+  displacement along the direction over the env step divided by its duration (0.1 s), i.e.
+  the torso's xy velocity along the direction averaged over the step (OGBench's reward);
+  the healthy bonus is Gym/Brax Ant's (1.0: falling ends the reward stream), the control
+  cost a tenth of theirs (0.05), which keeps the gait smooth without making standing
+  still the first thing PPO learns;
+- a new uniform direction every `direction_every` steps (OGBench: 100);
+- termination (automatic reset) when the torso z leaves [min_z, max_z] or the torso is
+  upside down; truncation after `episode_length` steps (1000); each reset draws OGBench's
+  qpos/qvel noise and a random heading, so the policy sees every heading/direction pair.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from mujoco import mjx
+
+from mjx_gcrl.env import physics
+from mjx_gcrl.env.ant import AntMazeEnv, build_ant_spec
+from mjx_gcrl.env.maze import make_mjx_data, put_mjx_model
+
+OBS_DIM, ACT_DIM = 29, 8
+
+
+@dataclasses.dataclass(frozen=True)
+class DirectionEnvConfig:
+    """The open-floor direction-following task."""
+
+    episode_length: int = 1000
+    """Env steps before an episode is truncated (and the ant reset)."""
+    direction_every: int = 100
+    """Env steps between new commanded directions (OGBench: 100)."""
+    healthy_reward: float = 1.0
+    """Reward per step for ending the step healthy."""
+    ctrl_cost: float = 0.05
+    """Weight of the control cost |a|^2 (a in [-1, 1]^8). Gym's 0.5 makes "hold still" PPO's
+    first optimum here: the policy shrinks its actions and its std before any gait appears."""
+    min_z: float = 0.2
+    """Terminate when the torso z drops below this."""
+    max_z: float = 1.0
+    """Terminate when the torso z rises above this."""
+    terminate_flipped: bool = True
+    """Also terminate when the torso is upside down (its z axis points down)."""
+    random_heading: bool = True
+    """Start each episode with a uniformly random yaw (else OGBench's fixed heading)."""
+    solver_iterations: Optional[int] = None
+    """Newton iterations of the constraint solver (None: the maze ant's budget,
+    `AntMazeEnv.mjx_solver_iterations`, so the expert learns the physics it collects data in)."""
+    ls_iterations: Optional[int] = None
+    """Line-search iterations per Newton iteration (None: `AntMazeEnv.mjx_ls_iterations`)."""
+
+
+@struct.dataclass
+class DirState:
+    data: mjx.Data
+    obs: jax.Array
+    direction: jax.Array
+    key: jax.Array
+    t: jax.Array
+    reward: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+    final_obs: jax.Array   # observation reached by the last step, before an automatic reset
+    metrics: dict
+
+
+def random_direction(key):
+    angle = jax.random.uniform(key, (), minval=0.0, maxval=2 * jnp.pi)
+    return jnp.stack([jnp.cos(angle), jnp.sin(angle)])
+
+
+def _quat_mul(a, b):
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return jnp.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+
+
+class DirectionEnv:
+    """One ant on an open floor, commanded to walk along a direction. Pure reset/step (PPO's
+    env protocol, see mjx_gcrl/expert/ppo.py); the env resets itself when an episode ends."""
+
+    frame_skip = 5
+    obs_dim, act_dim = OBS_DIM, ACT_DIM
+
+    def __init__(self, cfg: DirectionEnvConfig = DirectionEnvConfig()):
+        self.cfg = cfg
+        self.mj_model = build_ant_spec(maze=None, max_contacts=AntMazeEnv.mjx_max_contacts).compile()
+        # The maze ant's MJX budget unless told otherwise (None there: the model's 100 / 50).
+        self.model = put_mjx_model(
+            self.mj_model,
+            cfg.solver_iterations if cfg.solver_iterations is not None else AntMazeEnv.mjx_solver_iterations,
+            cfg.ls_iterations if cfg.ls_iterations is not None else AntMazeEnv.mjx_ls_iterations)
+        self.dt = float(self.mj_model.opt.timestep) * self.frame_skip
+        self._data0 = make_mjx_data(self.model)
+        self._qpos0 = jnp.asarray(self.mj_model.qpos0, jnp.float32)
+
+    def get_obs(self, data, direction):
+        return jnp.concatenate([data.qpos[2:], data.qvel, direction])
+
+    def physics(self, data, action):
+        """The maze ant's step (ctrl = action, then frame_skip steps of mjx_gcrl.env.physics)."""
+        data = data.replace(ctrl=jnp.clip(action, -1.0, 1.0))
+        with jax.default_matmul_precision('highest'):  # no TF32 on GPUs (see MazeEnv._substeps)
+            return jax.lax.fori_loop(0, self.frame_skip, lambda _, d: physics.step(self.model, d),
+                                     data)
+
+    def healthy(self, qpos):
+        z_ok = (qpos[2] >= self.cfg.min_z) & (qpos[2] <= self.cfg.max_z)
+        up_z = 1.0 - 2.0 * (qpos[4] ** 2 + qpos[5] ** 2)  # world z of the torso's z axis (unit quat)
+        return z_ok & (up_z > 0.0) if self.cfg.terminate_flipped else z_ok
+
+    def reset(self, key) -> DirState:
+        k_pos, k_vel, k_yaw, k_dir, key = jax.random.split(key, 5)
+        m = self.mj_model
+        qpos = self._qpos0 + jax.random.uniform(k_pos, (m.nq,), minval=-0.1, maxval=0.1)
+        if self.cfg.random_heading:
+            yaw = jax.random.uniform(k_yaw, (), minval=0.0, maxval=2 * jnp.pi)
+            q = _quat_mul(jnp.stack([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)]), qpos[3:7])
+            qpos = qpos.at[3:7].set(q / jnp.linalg.norm(q))
+        data = self._data0.replace(qpos=qpos, qvel=0.1 * jax.random.normal(k_vel, (m.nv,)))
+        direction = random_direction(k_dir)
+        obs = self.get_obs(data, direction)
+        zero = jnp.zeros(())
+        return DirState(data=data, obs=obs, direction=direction, key=key, t=jnp.zeros((), jnp.int32), reward=zero,
+                        terminated=jnp.zeros((), bool), truncated=jnp.zeros((), bool), final_obs=obs,
+                        metrics=dict(speed=zero, ctrl_cost=zero))
+
+    def step(self, s: DirState, action) -> DirState:
+        cfg = self.cfg
+        action = jnp.clip(action, -1.0, 1.0)
+        data = self.physics(s.data, action)
+        speed = jnp.dot(data.qpos[:2] - s.data.qpos[:2], s.direction) / self.dt
+        healthy = self.healthy(data.qpos)
+        ctrl = cfg.ctrl_cost * jnp.sum(action ** 2)
+        reward = speed + cfg.healthy_reward * healthy - ctrl
+        key, k_dir, k_reset = jax.random.split(s.key, 3)
+        t = s.t + 1
+        direction = jnp.where(t % cfg.direction_every == 0, random_direction(k_dir), s.direction)
+        final_obs = self.get_obs(data, direction)
+        terminated, truncated = ~healthy, healthy & (t >= cfg.episode_length)
+        fresh = self.reset(k_reset)
+        done = terminated | truncated
+        pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(done, x, y), a, b)  # noqa: E731
+        data, direction, t = pick((fresh.data, fresh.direction, fresh.t), (data, direction, t))
+        return DirState(data=data, obs=self.get_obs(data, direction), direction=direction, key=key, t=t,
+                        reward=reward, terminated=terminated, truncated=truncated, final_obs=final_obs,
+                        metrics=dict(speed=speed, ctrl_cost=ctrl))

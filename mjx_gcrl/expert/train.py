@@ -1,0 +1,148 @@
+"""Train the ant's direction-following expert with PPO on the open-floor MJX env.
+
+`python -m mjx_gcrl.expert --out DIR [--time-budget-s S]` writes DIR/ant_expert.npz
+(the policy: weights, observation statistics and a JSON card) every `save_every_s` and at
+the end, DIR/ppo_state.msgpack (to resume), DIR/progress.csv, all by write-then-rename.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+import time
+
+import jax
+import numpy as np
+from flax import serialization
+
+from mjx_gcrl.expert.direction import DirectionEnv, DirectionEnvConfig
+from mjx_gcrl.expert.policy import save_expert
+from mjx_gcrl.expert.ppo import PPO, PPOConfig
+
+# --- training -----------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class ExpertTrainConfig:
+    """Train the ant's direction-following expert with PPO on the open-floor MJX env."""
+
+    out: str = 'runs/ant_expert'
+    """Output directory: ant_expert.npz (the policy), ppo_state.msgpack, progress.csv."""
+    seed: int = 0
+    """Seed of the PPO run."""
+    env_steps: int = 200_000_000
+    """Stop after this many env steps (summed over the parallel envs)."""
+    time_budget_s: float = 0.0
+    """Stop before this many seconds since start-up (compilation included) would pass; 0 = none."""
+    chunk_iterations: int = 5
+    """PPO iterations per compiled chunk (one progress line per chunk)."""
+    save_every_s: float = 60.0
+    """Write the policy and the resume state at least this often."""
+    resume: bool = True
+    """Continue from OUT/ppo_state.msgpack when it exists (the envs restart from fresh resets)."""
+    env: DirectionEnvConfig = DirectionEnvConfig()
+    """The task."""
+    ppo: PPOConfig = PPOConfig()
+    """PPO hyperparameters."""
+
+
+def _card(cfg: ExpertTrainConfig, env, env_steps: int, iteration: int, metrics: dict) -> dict:
+    opt = env.mj_model.opt
+    return dict(policy_hidden=list(cfg.ppo.policy_hidden), min_std=cfg.ppo.min_std,
+                solver=dict(iterations=int(opt.iterations), ls_iterations=int(opt.ls_iterations)),
+                normalize_obs=cfg.ppo.normalize_obs, obs='concat(qpos[2:], qvel, direction)',
+                env_steps=env_steps, iteration=iteration, train_speed=metrics.get('env/speed'),
+                env=dataclasses.asdict(cfg.env), ppo=dataclasses.asdict(cfg.ppo), seed=cfg.seed)
+
+
+def _resume_blob(ts):
+    return dict(params=ts.params, opt_state=ts.opt_state, norm=ts.norm, key=ts.key, iteration=ts.iteration)
+
+
+def write_run(out: str, blob: dict, card: dict) -> None:
+    """OUT/ant_expert.npz (the policy of `blob`) and OUT/ppo_state.msgpack (all of it), atomically."""
+    save_expert(os.path.join(out, 'ant_expert.npz'), blob['params']['policy'], blob['norm'], card)
+    path = os.path.join(out, 'ppo_state.msgpack')
+    tmp = f'{path}.tmp{os.getpid()}'
+    with open(tmp, 'wb') as f:
+        f.write(serialization.to_bytes(blob))
+    os.replace(tmp, path)
+
+
+def log_progress(csv_path: str, row: dict, header: list | None, log=print, echo: bool = True) -> list:
+    """Append `row` to the progress CSV (header written once per file) and echo it; returns the header."""
+    if echo:
+        log(' '.join(f'{k}={v:.4g}' if isinstance(v, float) else f'{k}={v}' for k, v in row.items()))
+    if header is None:
+        header = list(row)
+        if not os.path.isfile(csv_path):
+            with open(csv_path, 'w') as f:
+                f.write(','.join(header) + '\n')
+    with open(csv_path, 'a') as f:
+        f.write(','.join(str(row[k]) for k in header) + '\n')
+    return header
+
+
+def train(cfg: ExpertTrainConfig, log=print) -> dict:
+    """Run PPO; returns the last chunk's metrics. Safe to interrupt at any point."""
+    t_start = time.perf_counter()
+    os.makedirs(cfg.out, exist_ok=True)
+    env = DirectionEnv(cfg.env)
+    ppo = PPO(env, cfg.ppo)
+    ts = ppo.init(jax.random.PRNGKey(cfg.seed))
+    state_path = os.path.join(cfg.out, 'ppo_state.msgpack')
+    if cfg.resume and os.path.isfile(state_path):
+        with open(state_path, 'rb') as f:
+            blob = serialization.from_bytes(_resume_blob(ts), f.read())
+        ts = ts.replace(**blob)
+        log(f'resumed from {state_path} at iteration {int(ts.iteration)}')
+    per_iter = cfg.ppo.num_envs * cfg.ppo.unroll_length
+    csv_path = os.path.join(cfg.out, 'progress.csv')
+    metrics, last_save, chunk_s, header = {}, time.perf_counter(), 0.0, None
+    log(f'PPO on {jax.devices()[0].device_kind}: {cfg.ppo.num_envs} envs x {cfg.ppo.unroll_length} steps = '
+        f'{per_iter:,} env steps per iteration, {cfg.chunk_iterations} iterations per line; '
+        f'the first line waits for compilation')
+
+    def save():
+        it = int(ts.iteration)
+        write_run(cfg.out, _resume_blob(ts), _card(cfg, env, it * per_iter, it, metrics))
+
+    while int(ts.iteration) * per_iter < cfg.env_steps:
+        elapsed = time.perf_counter() - t_start
+        if cfg.time_budget_s and elapsed + 1.2 * chunk_s + 5.0 > cfg.time_budget_s:
+            log(f'time budget: stopping at {elapsed:.0f} s')
+            break
+        t0 = time.perf_counter()
+        ts, m = ppo.train_chunk(ts, cfg.chunk_iterations)
+        metrics = {k: float(v) for k, v in jax.device_get(m).items()}
+        secs = time.perf_counter() - t0
+        chunk_s = secs if header is not None else 0.0  # the first chunk's time is mostly compilation
+        if not np.isfinite(metrics['policy_loss']) or not np.isfinite(metrics['value_loss']):
+            log('non-finite loss: stopping; the last saved policy is kept')
+            return metrics
+        it = int(ts.iteration)
+        row = dict(iteration=it, env_steps=it * per_iter, seconds=round(time.perf_counter() - t_start, 1),
+                   steps_per_s=round(cfg.chunk_iterations * per_iter / secs), **metrics)
+        header = log_progress(csv_path, row, header, log)
+        if time.perf_counter() - last_save >= cfg.save_every_s:
+            save()
+            last_save = time.perf_counter()
+    save()
+    log(f'wrote {os.path.join(cfg.out, "ant_expert.npz")} after {int(ts.iteration) * per_iter:,} env steps '
+        f'in {time.perf_counter() - t_start:.0f} s')
+    return metrics
+
+
+def main(argv=None):
+    import tyro
+
+    cfg = tyro.cli(ExpertTrainConfig, args=argv)
+    try:
+        train(cfg, log=lambda s: print(s, flush=True))
+    except ValueError as e:
+        sys.exit(f'error: {e}')
+
+
+if __name__ == '__main__':
+    main()
