@@ -204,11 +204,19 @@ def to_json(obj) -> str:
     return json.dumps(conv(obj), indent=1)
 
 
-def from_json(text: str) -> TrainConfig:
+def from_json(text: str, source: str = 'the run config') -> TrainConfig:
+    """A run's config.json -> TrainConfig. Unknown keys are refused by name (a file written
+    by another version, or edited by hand), never dropped silently."""
     d = json.loads(text)
     d = d.get('train', d)
+    if not isinstance(d, dict):
+        raise ValueError(f'{source}: expected a JSON object of TrainConfig fields, got {type(d).__name__}')
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(d) - fields)
+    if unknown:
+        raise ValueError(f'{source}: unknown keys {", ".join(unknown)} (TrainConfig has no such fields; '
+                         'was it written by another version of mjx_gcrl?)')
     for k in ('hidden_dims', 'value_goal_probs', 'actor_goal_probs'):
         if d.get(k) is not None:
             d[k] = tuple(d[k])
-    return TrainConfig(**{k: v for k, v in d.items() if k in fields})
+    return TrainConfig(**d)

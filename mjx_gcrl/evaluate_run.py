@@ -21,7 +21,7 @@ def restore_run(run_dir: str, eval_episodes: int | None = None, step: int | None
     if not os.path.isfile(path):
         raise FileNotFoundError(f'{run_dir} is not a run directory (no config.json)')
     with open(path) as f:
-        cfg = config.from_json(f.read())
+        cfg = config.from_json(f.read(), path)
     if eval_episodes is not None:
         cfg = dataclasses.replace(cfg, eval_episodes=eval_episodes)
     ds = data.load_dataset(ensure_dataset(cfg))

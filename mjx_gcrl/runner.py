@@ -132,7 +132,7 @@ def train_run(cfg: TrainConfig, log=print) -> dict:
             raise FileNotFoundError(f'--resume {run_dir}: no config.json there, so it is not a run directory')
         with open(cfg_path) as f:
             # devices / distributed describe the machine, not the run: take them from this command
-            cfg = dataclasses.replace(config.from_json(f.read()), resume=None, progress=cfg.progress,
+            cfg = dataclasses.replace(config.from_json(f.read(), cfg_path), resume=None, progress=cfg.progress,
                                       devices=cfg.devices, distributed=cfg.distributed)
     else:
         config.check(cfg)
