@@ -23,7 +23,9 @@ if [ "${1:-}" = precision ]; then
   # bfloat16 with float32 ends against the program before them (OLD: a directory holding that
   # program's mjx_gcrl/ and bench/): the error at trained scale, then 8 bf16 Pi-HIQL seeds' updates/s,
   # old, new, old again (~6 min)
-  old=$(cd "${OLD:-.old}" && pwd); site=${SITE:-$PWD/.site}; cp bench/bench_precision.py "$old/bench/"
+  # OLD's own bench/bench_precision.py when it has one (a tree from before the package layout), else this one
+  old=$(cd "${OLD:-.old}" && pwd); site=${SITE:-$PWD/.site}
+  [ -f "$old/bench/bench_precision.py" ] || cp bench/bench_precision.py "$old/bench/"
   nvidia-smi --query-gpu=name --format=csv,noheader
   for tree in "$old" "$PWD"; do
     tag=$([ "$tree" = "$PWD" ] && echo new || echo old)
@@ -35,7 +37,7 @@ if [ "${1:-}" = precision ]; then
   for tree in "$old" "$PWD" ${OLD_AGAIN:+"$old"}; do
     tag=$([ "$tree" = "$PWD" ] && echo new || echo old)
     configs=$([ "$tree" = "$PWD" ] && echo "${NEW_CONFIGS:-bfloat16:8}" || echo bfloat16:8)
-    (cd "$tree" && PYTHONPATH="$site:$tree" run 260 bench/bench_train.py --agents pi-hiql --chunk 500 \
+    (cd "$tree" && PYTHONPATH="$site:$tree" run "${TRAIN_TIMEOUT:-260}" bench/bench_train.py --agents pi-hiql --chunk 500 \
         --host-updates 0 --configs $configs --dataset-dir /tmp/ds --label "$tag program" \
         --out-name "train_$tag.md"); fold
   done

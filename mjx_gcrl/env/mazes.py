@@ -22,7 +22,7 @@ import numpy as np
 MAZE_UNIT = 4.0
 MAZE_HEIGHT = 0.5
 OFFSET = 4.0
-ENVS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'envs')
+ENVS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), 'envs')
 UNREACHABLE = 10**6
 
 
