@@ -64,7 +64,7 @@ class PointMazeEnv(MazeEnv):
 
     def physics(self, data, action):
         """OGBench's point step rule: qpos += 0.2 a, qvel = 0, then frame_skip physics steps."""
-        # Local walls are placed from the cell the step starts in (see the module docstring).
+        # Local walls are placed from the cell the step starts in (see env/maze.py).
         data = self._place_walls(data)
         data = data.replace(qpos=data.qpos + 0.2 * jnp.clip(action, -1.0, 1.0), qvel=jnp.zeros_like(data.qvel))
         return self._substeps(data)
