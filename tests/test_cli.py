@@ -22,7 +22,8 @@ def test_help_lists_every_field(script, fields):
     for f in fields:
         assert f in out.stdout, f
     assert 'Gradient updates per seed' in out.stdout or script != 'train.py'  # field docstrings are shown
-    flags = {'--flat-optimizer', '--remat', '--norm-dtype'}  # deleted options (no measured gain)
+    # deleted options (no measured gain)
+    flags = {'--flat-optimizer', '--remat', '--norm-dtype', '--solver-loop', '--unroll-substeps', '--unroll-line-search'}
     assert not flags & set(out.stdout.split()), flags & set(out.stdout.split())
 
 
