@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Every GPU benchmark of bench/, sized to fit one 10-minute device command; tables go to $OUT.
-# On the device machine (after the wheel install line of ../shared/device/wheelhouse.sh):
+# On the device machine, with this project and its dependencies installed (no network there: pip install from wheels):
 #   bash bench/run_all.sh            # collect, train, eval, a kernel profile of training: ~7 min on an H100
 #   bash bench/run_all.sh protocol   # the full protocol, as many updates as PROTOCOL_STEPS says (PROTOCOL_AGENTS, _SEEDS, _DTYPE)
 #   bash bench/run_all.sh eval       # evaluation split into its parts (seed vmap, policy, physics): ~5 min
@@ -8,7 +8,7 @@
 #   bash bench/run_all.sh fused      # bar 2: the frozen passes as fused kernels, alone and in the update, then a profile (~8 min)
 #   bash bench/run_all.sh train      # bar 2: TRAIN_CONFIGS beside the host loop, then a kernel profile (PROFILE_OPTIONS, e.g. foldout; default: the default program) (~4 min)
 #   bash bench/run_all.sh precision  # bfloat16's float32 ends: error at trained scale and updates/s, beside OLD's program (~7 min)
-#   bash bench/run_all.sh reference  # learning parity beside the reference implementations in REF (~8 min)
+#   bash bench/run_all.sh reference  # learning parity beside the reference implementations in REF (~8 min; REF_AGENTS, REF_SEEDS, REF_STEPS)
 #   bash bench/run_all.sh ant-train  # HIQL beside Pi-HIQL on antmaze-large-navigate (ENV=... for another maze, e.g.
 #                                    # pointmaze-medium-navigate; DTYPE, BUDGET), 4 seeds, equal updates in a time budget
 set -u
@@ -49,7 +49,7 @@ if [ "${1:-}" = reference ]; then
   ref=$(cd "${REF:-.ref}" && pwd)
   python3 collect.py --dataset pointmaze-medium-navigate --out-dir /tmp/ds 2>&1 | grep -v -i warp | tail -2
   for agent in ${REF_AGENTS:-pi-hiql hiql gcivl}; do
-    timeout "${REF_TIMEOUT:-540}" python3 bench/bench_reference.py --agents "$agent" --seeds "${REF_SEEDS:-8}" --steps 10000 \
+    timeout "${REF_TIMEOUT:-540}" python3 bench/bench_reference.py --agents "$agent" --seeds "${REF_SEEDS:-8}" --steps "${REF_STEPS:-10000}" \
         --episodes 10 --hidden 256 256 --batch 256 --dataset-dir /tmp/ds --jobs "${REF_JOBS:-4}" \
         --ogbench-impls "$ref/ogbench_impls" --eik-hiql "$ref/eik_hiql" --out "$OUT/reference_$agent.json" \
         > "$OUT/reference_$agent.log" 2>&1 &
