@@ -21,25 +21,25 @@ fold() { for f in "$OUT"/*.md; do case "$f" in "$OUT/tables.md"|"$OUT/reference.
 run() { local t=$1; shift; echo "+ $*"; timeout "$t" python3 "$@" 2>&1 | grep -v -i 'warp' | tee -a "$OUT/bench.log" | tail -12; }
 if [ "${1:-}" = precision ]; then
   # bfloat16 with float32 ends against the program before them (OLD: a directory holding that
-  # program's mjx_gcrl/ and bench/): the error at trained scale, then 8 bf16 Pi-HIQL seeds' updates/s,
-  # old, new, old again (~6 min)
+  # program's mjx_gcrl/ and bench/): 8 bf16 Pi-HIQL seeds' updates/s, old then new (NEW_CONFIGS,
+  # e.g. XLA's frozen passes and the LayerNorm folds beside the default; OLD_AGAIN=1: old again,
+  # the spread), then the frozen passes' error at trained scale, new then old (~6 min)
   # OLD's own bench/bench_precision.py when it has one (a tree from before the package layout), else this one
   old=$(cd "${OLD:-.old}" && pwd); site=${SITE:-$PWD/.site}
   [ -f "$old/bench/bench_precision.py" ] || cp bench/bench_precision.py "$old/bench/"
   nvidia-smi --query-gpu=name --format=csv,noheader
-  for tree in "$old" "$PWD"; do
-    tag=$([ "$tree" = "$PWD" ] && echo new || echo old)
-    (cd "$tree" && PYTHONPATH="$site:$tree" run 150 bench/bench_precision.py --label "$tag program" \
-        --out-name "precision_$tag.md"); fold
-  done
   timeout 90 python3 collect.py --dataset pointmaze-medium-navigate --num-episodes 200 --out-dir /tmp/ds >/dev/null 2>&1
-  # old, new (NEW_CONFIGS, e.g. its LayerNorm folds beside the default), and with OLD_AGAIN=1 old again (the spread)
   for tree in "$old" "$PWD" ${OLD_AGAIN:+"$old"}; do
     tag=$([ "$tree" = "$PWD" ] && echo new || echo old)
     configs=$([ "$tree" = "$PWD" ] && echo "${NEW_CONFIGS:-bfloat16:8}" || echo bfloat16:8)
-    (cd "$tree" && PYTHONPATH="$site:$tree" run "${TRAIN_TIMEOUT:-260}" bench/bench_train.py --agents pi-hiql --chunk 500 \
-        --host-updates 0 --configs $configs --dataset-dir /tmp/ds --label "$tag program" \
+    (cd "$tree" && PYTHONPATH="$site:$tree" run "${TRAIN_TIMEOUT:-260}" bench/bench_train.py --agents pi-hiql \
+        --chunk "${CHUNK:-500}" --host-updates 0 --configs $configs --dataset-dir /tmp/ds --label "$tag program" \
         --out-name "train_$tag.md"); fold
+  done
+  for tree in "$PWD" "$old"; do
+    tag=$([ "$tree" = "$PWD" ] && echo new || echo old)
+    (cd "$tree" && PYTHONPATH="$site:$tree" run 150 bench/bench_precision.py --label "$tag program" \
+        --out-name "precision_$tag.md"); fold
   done
   exit
 fi
