@@ -1,5 +1,6 @@
 """Dataset generation: OGBench file layout, the collector's rules, and the CLI."""
 
+import dataclasses
 import json
 import os
 
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 
 from mjx_gcrl import collect, data, mazes
+from mjx_gcrl.env import EnvConfig, MazeEnv
 
 
 def test_files_cards_and_ogbench_loader(tiny_dataset_dir):
@@ -28,7 +30,7 @@ def test_files_cards_and_ogbench_loader(tiny_dataset_dir):
     np.testing.assert_array_equal(ds['qpos'], ds['observations'])  # point obs = qpos, the state before the step
 
 
-def test_collector_follows_the_oracle_with_noise(tiny_dataset_dir):
+def test_dataset_steps_follow_the_step_rule_and_cover_the_maze(tiny_dataset_dir):
     raw = data.load_npz(os.path.join(tiny_dataset_dir, 'pointmaze-tiny-navigate-v0.npz'))
     obs, act = raw['observations'], raw['actions']
     assert np.abs(act).max() <= 1.0
@@ -43,6 +45,151 @@ def test_collector_follows_the_oracle_with_noise(tiny_dataset_dir):
     assert (cells >= 0).all() and len(np.unique(cells)) == maze.num_free
     disp = np.linalg.norm(obs.reshape(40, 201, 2)[:, -1] - obs.reshape(40, 201, 2)[:, 0], axis=1)
     assert np.mean(np.abs(act).sum(1) > 0.5) > 0.9 and disp.mean() > 2.0
+
+
+class _StepRuleEnv(MazeEnv):
+    """The point maze with OGBench's step rule and no contact solver (the collector's own
+    logic compiles in seconds), whose recorded qvel of step t+1 is the goal the collector
+    held at step t: the collector's goals, never stored in a dataset, can be checked."""
+
+    def physics(self, data, action):
+        return data.replace(qpos=data.qpos + 0.2 * jnp.clip(action, -1.0, 1.0))
+
+    def step(self, state, action):
+        new = super().step(state, action)
+        return new.replace(data=new.data.replace(qvel=state.goal_xy))
+
+
+def _collect_with_goals(recipe, episodes=64, seed=3):
+    """Episodes of `recipe` on the step-rule env: xy [E, T, 2], actions, and goal [E, T-1, 2]
+    (the goal of each step but the last)."""
+    env = _StepRuleEnv(EnvConfig(maze=recipe.maze))
+    rec = jax.jit(collect.make_collect_episodes(env, recipe))(jax.random.split(jax.random.PRNGKey(seed), episodes))
+    rec = {k: np.asarray(v) for k, v in rec.items()}
+    return env, rec['qpos'], rec['actions'], rec['qvel'][:, 1:]
+
+
+def _bfs_directions(env, xy, goal):
+    """The oracle's unit direction from each xy to the BFS subgoal towards goal's cell."""
+    t = env.tables
+
+    def one(p, g):
+        sub = mazes.oracle_subgoal(t, p, mazes.cell_of(t, g))
+        return (sub - p) / (jnp.linalg.norm(sub - p) + 1e-6)
+    flat = jax.jit(jax.vmap(one))(jnp.asarray(xy.reshape(-1, 2)), jnp.asarray(goal.reshape(-1, 2)))
+    return np.asarray(flat).reshape(xy.shape)
+
+
+def _cosines(a, d):
+    return np.sum(a * d, -1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(d, axis=-1) + 1e-9)
+
+
+def _assert_oracle_with_noise(actions, dirs, noise):
+    """The actions are clip(BFS direction + noise * N(0, 1)): their mean cosine to the BFS
+    direction is that of the recipe's noise level (simulated from the same directions), not
+    of a noise half or twice as large."""
+    cos = _cosines(actions, dirs).ravel()
+    rng = np.random.default_rng(0)
+    d = np.repeat(dirs.reshape(-1, 2), 4, axis=0)
+
+    def expected(sigma):
+        return _cosines(np.clip(d + sigma * rng.normal(size=d.shape), -1, 1), d).mean()
+    want, half, double = expected(noise), expected(noise / 2), expected(noise * 2)
+    assert abs(cos.mean() - want) < 0.01, (cos.mean(), want)
+    assert min(abs(want - half), abs(want - double)) > 0.05  # the tolerance tells these apart
+    assert np.abs(actions).max() <= 1.0
+
+
+def test_navigate_collector_follows_the_bfs_oracle_and_resamples_goals_on_success():
+    """pointmaze-tiny-navigate's recipe: every action is the BFS oracle's direction towards
+    the current goal plus N(0, 0.5^2) noise; a goal is a vertex cell's centre plus OGBench's
+    +-1 noise, and a new one is drawn exactly at the steps that reach the goal (within 1.0)."""
+    recipe = collect.load_recipe('pointmaze-tiny-navigate')
+    assert recipe.noise == 0.5
+    env, xy, act, goal = _collect_with_goals(recipe)
+    T = xy.shape[1]
+    dirs = _bfs_directions(env, xy[:, :-1], goal)
+    _assert_oracle_with_noise(act[:, :-1], dirs, recipe.noise)
+    # A goal is reached when the step ends within 1.0 of it; the next step has a new goal, and
+    # only then does the goal change.
+    reached = np.linalg.norm(xy[:, 1:] - goal, axis=-1) <= env.success_radius  # [E, T-1]
+    changed = np.any(goal[:, 1:] != goal[:, :-1], axis=-1)                     # [E, T-2]
+    np.testing.assert_array_equal(changed, reached[:, :-1])
+    assert reached.sum() > 2 * len(xy), reached.sum()  # several goals per episode
+    # goals: vertex cells (the tiny maze's 4 corners), within +-1 of the cell centre
+    maze = env.maze
+    cells = np.asarray(mazes.cell_of(env.tables, jnp.asarray(goal)))
+    assert maze.vertex[cells].all() and set(np.unique(cells)) == set(np.flatnonzero(maze.vertex))
+    centre = maze.ij_to_xy(maze.free_ij[cells])
+    assert np.abs(goal - centre).max() <= 1.0 and np.abs(goal - centre).max() > 0.9
+    assert T == recipe.episode_steps
+
+
+def test_stitch_collector_keeps_one_goal_at_the_stitch_distance():
+    """pointmaze-tiny-stitch's recipe: each episode's goal lies `stitch_steps` BFS steps from
+    its start cell and stays for the whole episode, even after it is reached; the actions
+    follow the oracle with the recipe's noise."""
+    recipe = collect.load_recipe('pointmaze-tiny-stitch')
+    assert (recipe.kind, recipe.stitch_steps, recipe.episode_steps, recipe.noise) == ('stitch', 2, 51, 0.5)
+    env, xy, act, goal = _collect_with_goals(recipe, episodes=128)
+    np.testing.assert_array_equal(goal, np.broadcast_to(goal[:, :1], goal.shape))  # one goal per episode
+    maze = env.maze
+    start = np.asarray(mazes.cell_of(env.tables, jnp.asarray(xy[:, 0])))
+    end = np.asarray(mazes.cell_of(env.tables, jnp.asarray(goal[:, 0])))
+    np.testing.assert_array_equal(maze.dist[start, end], recipe.stitch_steps)
+    assert len(np.unique(start)) == maze.num_free  # every start cell occurs
+    dist = np.linalg.norm(xy[:, 1:] - goal, axis=-1)
+    reached = dist <= env.success_radius
+    assert reached.any(1).mean() > 0.6, reached.any(1).mean()
+    # after the first arrival the episode goes on towards the same goal: it stays there
+    after = np.arange(dist.shape[1]) >= np.argmax(reached, 1)[:, None]
+    assert (dist[after & reached.any(1)[:, None]] < 2.0).mean() > 0.95
+    _assert_oracle_with_noise(act[:, :-1], _bfs_directions(env, xy[:, :-1], goal), recipe.noise)
+
+
+def test_explore_collector_draws_a_new_random_direction_every_few_steps():
+    """explore: a uniformly random unit direction, redrawn every `explore_every` steps (at
+    t = 0, 10, 20, ...) and held in between; without noise the actions are those directions."""
+    recipe = collect.Recipe(maze='tiny', kind='explore', num_episodes=64, episode_steps=60, noise=0.0)
+    assert recipe.explore_every == 10 and collect.load_recipe('antmaze-medium-explore').noise == 1.0
+    env, xy, act, goal = _collect_with_goals(recipe)
+    np.testing.assert_allclose(np.linalg.norm(act, axis=-1), 1.0, atol=1e-5)
+    blocks = act.reshape(len(act), 6, 10, 2)
+    np.testing.assert_array_equal(blocks, np.broadcast_to(blocks[:, :, :1], blocks.shape))  # held for 10 steps
+    first = blocks[:, :, 0]                                                                  # [E, 6, 2]
+    assert (np.abs(first[:, 1:] - first[:, :-1]).max(-1) > 1e-3).mean() > 0.98              # redrawn every 10
+    angle = np.arctan2(first[..., 1], first[..., 0]).ravel()
+    np.testing.assert_allclose(np.histogram(angle, bins=4, range=(-np.pi, np.pi))[0] / angle.size, 0.25, atol=0.05)
+    assert np.linalg.norm(first.reshape(-1, 2).mean(0)) < 0.1
+
+
+def test_val_file_has_its_own_seed_and_is_deterministic(tiny_dataset_dir, tmp_path, monkeypatch):
+    """The validation file is collected with the card's seed + 1, the training file with the
+    seed: a collection from seed + 1 is the validation file, bit for bit, and a second
+    collection writes the same files. Checked on the step-rule env (the seeding is the
+    collector's, not the physics')."""
+    stem = os.path.join(tiny_dataset_dir, 'pointmaze-tiny-navigate-v0')
+    card = json.load(open(stem + '.card.json'))
+    assert (card['seed'], card['val_seed']) == (0, 1)
+    train, val = data.load_npz(stem + '.npz'), data.load_npz(stem + '-val.npz')
+    assert not np.allclose(val['observations'][:201], train['observations'][:201])
+
+    monkeypatch.setattr(collect, 'make_env', lambda cfg: _StepRuleEnv(cfg))
+    recipe = dataclasses.replace(collect.load_recipe('pointmaze-tiny-navigate'), episode_steps=21)
+    cards = [collect.write_dataset('pointmaze-tiny-navigate', str(tmp_path / d), num_episodes=10, recipe=recipe,
+                                   log=lambda *_: None) for d in ('a', 'b')]
+    assert cards[0]['files'] == cards[1]['files'] and cards[0]['val_seed'] == 1
+    files = [{split: data.load_npz(tmp_path / d / f'pointmaze-tiny-navigate-v0{split}.npz') for split in ('', '-val')}
+             for d in ('a', 'b')]
+    for split in ('', '-val'):
+        for k in files[0][split]:
+            np.testing.assert_array_equal(files[0][split][k], files[1][split][k])
+    env = _StepRuleEnv(EnvConfig(maze='tiny'))
+    # 1 + 10 episodes from seed 1: the first is the validation file (the same compiled program)
+    from_next_seed, _ = collect.collect(recipe, env, num_episodes=1, seed=1, val_episodes=10)
+    for k in from_next_seed:
+        np.testing.assert_array_equal(files[0]['-val'][k], from_next_seed[k], err_msg=k)
+    assert not np.allclose(files[0]['-val']['observations'], files[0]['']['observations'][:21])
 
 
 def test_stitch_goals_are_four_bfs_steps_away():
