@@ -1,5 +1,7 @@
 """The thin CLIs: --help documents every field; bad names exit with the valid ones listed."""
 
+import dataclasses
+import importlib.util
 import os
 import subprocess
 import sys
@@ -39,3 +41,56 @@ def test_bad_names_exit_with_a_message(script, args, msg):
     assert msg in out.stderr, out.stderr[-2000:]
     # MJX's note about its optional Warp backend, printed at import, is not shown to users
     assert 'warp' not in (out.stdout + out.stderr).lower(), out.stdout[-2000:]
+
+
+def _script(name):
+    """A CLI script as a module, to call its main() in this process (no jax start-up)."""
+    spec = importlib.util.spec_from_file_location(f'_cli_{name}', os.path.join(ROOT, f'{name}.py'))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize('make', ['missing', 'empty', 'logs only'])
+def test_resume_of_a_directory_that_is_not_a_run(tmp_path, make):
+    run = tmp_path / 'run'
+    if make != 'missing':
+        run.mkdir()
+    if make == 'logs only':
+        (run / 'metrics.csv').write_text('step,seed\n10,0\n')
+    with pytest.raises(SystemExit) as exit_:
+        _script('train').main(['--resume', str(run)])
+    msg = str(exit_.value.code)
+    assert msg.startswith('error: ') and str(run) in msg and 'not a run directory' in msg, msg
+    if make == 'missing':  # nothing is created
+        assert not run.exists()
+    else:
+        assert sorted(os.listdir(run)) == ([] if make == 'empty' else ['metrics.csv'])
+
+
+def test_eikonal_flags_reach_the_agent_config(monkeypatch):
+    """train.py's --eikonal-* flags become the agent's EikonalConfig (the one the Trainer
+    builds agents from and config.json records); without them the agent's preset holds."""
+    from mjx_gcrl import runner
+    from mjx_gcrl.eikonal import EikonalConfig
+    from mjx_gcrl.trainer import Trainer
+
+    seen = []
+
+    def fake_run(cfg):
+        seen.append(cfg)
+        raise ValueError('stop here')
+    monkeypatch.setattr(runner, 'train_run', fake_run)
+    train = _script('train')
+    common = ['--env', 'pointmaze-tiny-navigate', '--hidden-dims', '8']
+    for args in (['--agent', 'pi-gcivl', '--eikonal-weight', '0.25', '--eikonal-speed', 'linear',
+                  '--eikonal-variant', 'hjb', '--eikonal-obstacle', 'True'],
+                 ['--agent', 'hiql', '--eikonal-weight', '0.5'],
+                 ['--agent', 'pi-hiql']):
+        with pytest.raises(SystemExit, match='stop here'):
+            train.main(common + args)
+    got = [Trainer(cfg).agent_cfg.eikonal for cfg in seen]
+    default = EikonalConfig()
+    assert got[0] == dataclasses.replace(default, weight=0.25, speed='linear', variant='hjb', obstacle=True)
+    assert got[1] == dataclasses.replace(default, weight=0.5) and got[1].enabled
+    assert got[2] == dataclasses.replace(default, weight=1.0, speed='constant') and got[2].enabled
