@@ -317,6 +317,50 @@ def test_value_goal_fractions(jit_sample):
                                atol=0.01)
 
 
+def _goal_fractions(idxs, goals, end, m, p_cur, p_traj):
+    """Observed and exact expected fractions of goals that are the current index, a future
+    index of the own trajectory, or another index, for OGBench's goal rule (current with
+    p_cur; else a uniform future index with p_traj / (1 - p_cur), else a uniform index)."""
+    e = end[idxs]
+    at_end = idxs == e
+    q = p_traj / (1 - p_cur + 1e-6)
+    seen = [np.mean(goals == idxs), np.mean((goals > idxs) & (goals <= e)), np.mean((goals < idxs) | (goals > e))]
+    want = [np.mean(p_cur + (1 - p_cur) * (q * at_end + (1 - q) / m)),
+            np.mean((1 - p_cur) * (q * ~at_end + (1 - q) * (e - idxs) / m)),
+            np.mean((1 - p_cur) * (1 - q) * (1 - (e - idxs + 1) / m))]
+    return np.array(seen), np.array(want)
+
+
+@pytest.mark.parametrize('env,probs', [('pointmaze-medium-navigate', (0.0, 1.0, 0.0)),
+                                       ('pointmaze-medium-stitch', (0.0, 0.5, 0.5)),
+                                       ('antmaze-medium-explore', (0.0, 0.0, 1.0))])
+def test_actor_goal_fractions_of_each_preset(jit_sample, env, probs):
+    """The actor goals and the high-level actor goals of each dataset kind's preset
+    (navigate: the own trajectory's future; stitch: half future, half random; explore:
+    random), within 0.007 (over 4 standard errors at 100k samples) of their exact
+    probabilities; a random high-level goal's target is the low-level goal."""
+    from mjx_gcrl import config
+    from mjx_gcrl.config import TrainConfig
+    cfg = config.presets(TrainConfig(env=env, agent='hiql'))[1]
+    assert (cfg.actor_p_curgoal, cfg.actor_p_trajgoal, cfg.actor_p_randomgoal) == probs
+    assert not cfg.actor_geom_sample and cfg.subgoal_steps == 25
+    ds = index_dataset([201] * 100)
+    end, m = np.asarray(ds.traj_end), ds.size
+    b = jit_sample(jax.random.key(11), ds, BATCH, cfg)
+    idxs = idx_of(b['observations'])
+    p_cur, p_traj, p_rand = probs
+    for key, (pc, pt) in (('actor_goals', (p_cur, p_traj)), ('high_actor_goals', (0.0, 1 - p_rand))):
+        seen, want = _goal_fractions(idxs, idx_of(b[key]), end, m, pc, pt)
+        np.testing.assert_allclose(seen, want, atol=0.007, err_msg=key)
+        # the corrections are small: also the nominal current / future / other split
+        np.testing.assert_allclose(seen, [pc, pt, 1 - pc - pt], atol=0.015, err_msg=key)
+    hg, ht, low = idx_of(b['high_actor_goals']), idx_of(b['high_actor_targets']), idx_of(b['low_actor_goals'])
+    np.testing.assert_array_equal(low, np.minimum(idxs + 25, end[idxs]))
+    elsewhere = (hg < idxs) | (hg > end[idxs])  # only a random high-level goal lands there
+    assert elsewhere.any() == (p_rand > 0)
+    np.testing.assert_array_equal(ht[elsewhere], low[elsewhere])
+
+
 def test_rewards_and_masks(index_ds, default_batch, jit_sample):
     b = default_batch
     success = (idx_of(b['value_goals']) == idx_of(b['observations'])).astype(np.float32)
