@@ -244,22 +244,54 @@ def test_sample_actions():
     assert gcivl.sample_actions(obs[0], goals[0]).shape == (ACT,)
 
 
-def test_hiql_value_loss_decreases_on_a_fixed_batch():
-    cfg = agent_config('hiql', **TINY)
-    agent = jax.jit(lambda k: HIQLAgent.create(k, OBS, ACT, cfg))(jax.random.PRNGKey(8))
-    batch = make_batch(jax.random.PRNGKey(9), b=64)
+def _chain_batch(gamma, expectile):
+    """A deterministic chain s0 -> s1 -> ... -> s5 (one-hot states), every (s_i, g = s_j),
+    i <= j, with OGBench's rewards (-1, 0 at the goal) and masks; and a state b whose two
+    transitions towards g = s5 lead to s1 or to s3. Returns the batch and the fixed point of
+    the IVL backup: V*(s_i, s_j) = -(1 - gamma^(j - i)) / (1 - gamma), and V*(b, s5) the
+    expectile of its two backups, expectile * (the larger) + (1 - expectile) * (the smaller)."""
+    n, eye = 7, np.eye(7, dtype=np.float32)
+    v_chain = lambda k: -(1 - gamma ** k) / (1 - gamma)  # noqa: E731
+    rows = [(i, min(i + 1, 5), j) for i in range(6) for j in range(i, 6)] + [(6, 1, 5), (6, 3, 5)]
+    s, nxt, g = (np.array(c) for c in zip(*rows))
+    at_goal = s == g
+    hi, lo = -1 + gamma * v_chain(2), -1 + gamma * v_chain(4)
+    want = np.where(at_goal, 0.0, v_chain(g - s))
+    want[s == 6] = expectile * hi + (1 - expectile) * lo
+    b = len(rows)
+    batch = {'observations': eye[s], 'next_observations': eye[nxt], 'value_goals': eye[g],
+             'rewards': np.where(at_goal, 0.0, -1.0).astype(np.float32), 'masks': (~at_goal).astype(np.float32),
+             'actions': np.zeros((b, ACT), np.float32)}
+    for k in ('actor_goals', 'low_actor_goals', 'high_actor_goals', 'high_actor_targets'):
+        batch[k] = eye[g]
+    assert n == batch['observations'].shape[1]
+    return jax.tree.map(jnp.asarray, batch), want, (hi, lo)
+
+
+@pytest.mark.parametrize('name', ['hiql', 'gcivl'])
+def test_value_learns_the_fixed_point_of_the_ivl_backup(name):
+    """1000 updates on one small batch (a faster target, tau 0.05) bring the value net to the
+    fixed point of the IVL backup on a chain: the discounted step counts, 0 at the goal, and
+    at the branching state the agent's expectile (HIQL 0.7, GCIVL 0.9) of its two backups, not
+    their mean or maximum; within 0.02 (measured: 1e-3) on both heads. (Adam on a loss
+    already at 0 may jump later on; the step count is fixed.)"""
+    gamma = 0.9
+    cfg = agent_config(name, actor_hidden_dims=(16,), value_hidden_dims=(64, 64), discount=gamma, tau=0.05)
+    batch, want, (hi, lo) = _chain_batch(gamma, cfg.expectile)
+    agent = jax.jit(lambda k: make_agent(name, k, 7, ACT, cfg))(jax.random.PRNGKey(0))
 
     @jax.jit
     def train(agent):
-        def step(a, _):
-            a, info = a.update(batch)
-            return a, info['value/loss']
-        return jax.lax.scan(step, agent, None, length=100)
+        agent = jax.lax.fori_loop(0, 1000, lambda _, a: a.update(batch)[0], agent)
+        return agent, agent.nets.value.apply({'params': agent.params['value']}, batch['observations'],
+                                             batch['value_goals'])
 
-    _, losses = train(agent)
-    losses = np.asarray(losses)
-    assert np.isfinite(losses).all()
-    assert losses[-10:].mean() < 0.5 * losses[:5].mean(), losses[[0, 50, 99]]
+    _, v = train(agent)
+    v = np.asarray(v)  # [2 heads, B]
+    assert v.shape == (2, len(want))
+    np.testing.assert_allclose(v, np.broadcast_to(want, v.shape), atol=0.02)
+    # the tolerance tells the expectile from the backups' mean and maximum
+    assert min(abs(want[-1] - (hi + lo) / 2), abs(want[-1] - hi)) > 0.1
 
 
 # ----------------------------------------------------------------------------------------
