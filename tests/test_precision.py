@@ -8,7 +8,7 @@ import pytest
 
 from mjx_gcrl import agents
 from mjx_gcrl.fused import FrozenValue
-from mjx_gcrl.networks import GCValue
+from mjx_gcrl.networks import GCValue, value_and_state_gradients
 
 
 TRAINED = (256, 256)
@@ -41,20 +41,23 @@ def fitted(request):
     return request.param, _fit_value(request.param)
 
 
-def test_bfloat16_values_track_float32_at_trained_scale(fitted):
+@pytest.mark.parametrize('fold', ['none', 'weights', 'output'])
+def test_bfloat16_values_track_float32_at_trained_scale(fitted, fold):
     """Under bfloat16 the value net keeps float32 ends (the first layer's input, the output
     layer's accumulation and result), so V differences between states 0.05 apart track
     float32's at trained scale: within 0.11 on average (the differences themselves are about
-    0.15; one env step of the point moves up to 0.2), through the flax modules and the fused
-    kernels alike. Rounding the input to bfloat16 alone costs twice that."""
+    0.15; one env step of the point moves up to 0.2), through the flax modules with every
+    LayerNorm fold (the same parameters; 'weights' is the default, its 99th percentile within
+    twice the unfolded network's) and the fused kernels alike; the input gradients the
+    Eikonal term reads stay within 1%. Rounding the input to bfloat16 alone costs twice that."""
     rep_dim, params = fitted
     ks = jax.random.split(jax.random.PRNGKey(9), 3)
     s, g = (jax.random.uniform(k, (1024, 2), minval=20, maxval=40) for k in ks[:2])
     ang = jax.random.uniform(ks[2], (1024,), maxval=2 * np.pi)
     s2 = s + 0.05 * jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1)
 
-    def values(dtype, mode, inputs=(s, s2, g)):
-        f = FrozenValue(GCValue(TRAINED, rep_dim=rep_dim, dtype=dtype), mode)
+    def values(dtype, mode, inputs=(s, s2, g), fold_norm='none'):
+        f = FrozenValue(GCValue(TRAINED, rep_dim=rep_dim, dtype=dtype, fold_norm=fold_norm), mode)
         a, b, goal = inputs
         v = jax.jit(lambda x, y: f(params, x, y))
         return np.asarray(v(a, goal)), np.asarray(v(b, goal))
@@ -63,11 +66,30 @@ def test_bfloat16_values_track_float32_at_trained_scale(fitted):
     assert 55 < np.abs(v).min() and np.abs(v).max() < 220  # trained scale
     d = v2 - v
     assert np.abs(d).mean() > 0.1
-    for mode in ('xla', 'interpret'):
-        b, b2 = values(jnp.bfloat16, mode)
+
+    def errors(mode, fold_norm):
+        b, b2 = values(jnp.bfloat16, mode, fold_norm=fold_norm)
         assert b.dtype == np.float32
-        err = np.abs((b2 - b) - d)
-        assert err.mean() < 0.11 and np.quantile(err, 0.99) < 0.45, (mode, err.mean(), np.quantile(err, 0.99))
+        assert np.abs(b - v).mean() < 0.5, (mode, np.abs(b - v).mean())  # the values themselves (|V| 65-200)
+        return np.abs((b2 - b) - d)
+
+    unfolded = errors('xla', 'none')
+    assert unfolded.mean() < 0.11 and np.quantile(unfolded, 0.99) < 0.45, (unfolded.mean(), np.quantile(unfolded, 0.99))
+    if fold == 'none':  # the fused kernels fold the LayerNorms themselves: flax's fold_norm is not theirs
+        err = errors('interpret', 'none')
+        assert err.mean() < 0.11 and np.quantile(err, 0.99) < 0.45, (err.mean(), np.quantile(err, 0.99))
+    else:  # a fold: within the same mean, and a tail no more than twice the unfolded network's
+        err = errors('xla', fold)
+        assert err.mean() < 0.11, err.mean()
+        assert np.quantile(err, 0.99) < 2 * np.quantile(unfolded, 0.99), (np.quantile(err, 0.99),
+                                                                          np.quantile(unfolded, 0.99))
+    # the Eikonal term's input gradients (|grad V| about 5): within 1% (measured 0.2%)
+    grads = {dt: np.asarray(jax.jit(lambda x, y, dt=dt: value_and_state_gradients(
+        GCValue(TRAINED, rep_dim=rep_dim, dtype=dt, fold_norm=fold), params, x, y)[1])(s, g))
+        for dt in (jnp.float32, jnp.bfloat16)}
+    scale = np.linalg.norm(grads[jnp.float32], axis=-1).mean()
+    assert 4 < scale < 6
+    assert np.abs(grads[jnp.bfloat16] - grads[jnp.float32]).mean() < 0.01 * scale
     # what the first layer reading bfloat16 inputs would cost: the bar above can fail
     rounded = tuple(x.astype(jnp.bfloat16).astype(jnp.float32) for x in (s, s2, g))
     r, r2 = values(jnp.float32, 'xla', rounded)
@@ -104,8 +126,8 @@ def test_folded_layer_norm_is_the_same_network():
     weights ('weights'), and its normalisation to that Dense's matmul output as well
     ('output'). The same parameter tree and initial values as the unfolded network; in
     float32 the same values, input gradients and second-order parameter gradients (the
-    Eikonal term's) to rounding; in bfloat16 no further from float32 than the unfolded
-    network."""
+    Eikonal term's) to rounding. (bfloat16 is checked at trained scale, where rounding
+    matters: test_bfloat16_values_track_float32_at_trained_scale.)"""
     from mjx_gcrl.networks import GCValue, value_and_state_gradients
     s, g = (jax.random.normal(k, (64, 2)) for k in jax.random.split(jax.random.PRNGKey(0)))
 
@@ -132,9 +154,3 @@ def test_folded_layer_norm_is_the_same_network():
         np.testing.assert_allclose(vf, v, rtol=1e-5, atol=1e-5, err_msg=fold)
         np.testing.assert_allclose(dvf, dv, rtol=1e-4, atol=1e-5, err_msg=fold)
         jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-4 * scale, err_msg=fold), gpf, gp)
-    for fold in ('none', 'weights', 'output'):
-        _, (vb, dvb), _ = run(jnp.bfloat16, fold, p)
-        err = float(jnp.abs(vb - v).mean()), float(jnp.abs(dvb - dv).mean())
-        if fold == 'none':
-            ref = err
-        assert err[0] < 2 * ref[0] + 1e-3 and err[1] < 2 * ref[1] + 1e-3, (fold, err, ref)
