@@ -62,14 +62,20 @@ def test_teleport_moves_to_an_outbound_centre(scenarios):
     assert np.min(np.linalg.norm(outs - np.asarray(obs[0, 1]), axis=1)) < 1e-4
 
 
-def test_teleport_step_matches_ogbench():
+@pytest.fixture(scope='module')
+def teleport_step(teleport_env):
+    """The teleport maze's step of one State, compiled once for this module's tests."""
+    return jax.jit(teleport_env.step)
+
+
+def test_teleport_step_matches_ogbench(teleport_env, teleport_step):
     """From the same states, the teleport maze's step against the ogbench env's own step():
     the observation returned is the one before the jump and success is judged there, the
     physical state is at an outbound centre, the next step starts from it, and a step that
     ends just outside the trigger radius (1.5) does not jump. The exit is uniform over the
     three outbound teleports."""
     ref = _ogbench_env('teleport')
-    env = MazeEnv(EnvConfig(maze='teleport'))
+    env, step = teleport_env, teleport_step
     m = env.maze
     inbound = np.asarray(m.ij_to_xy(m.teleport_in[0]))   # (20, 12): a vertical corridor
     outs = np.asarray(m.ij_to_xy(m.teleport_out))
@@ -77,7 +83,6 @@ def test_teleport_step_matches_ogbench():
     # Starts 1.65 above the inbound centre: one step down ends 1.45 from it (a jump); 1.75: 1.55 (none).
     # The goal lies 0.45 below the end of the jumping step: reached before the jump, far from every exit.
     cases = [(inbound + [0.0, 1.65], True), (inbound + [0.0, 1.75], False)]
-    step = jax.jit(env.step)
     for start, jumps in cases:
         goal = start + [0.0, -0.2 - 0.45]
         ref.reset(seed=0)
@@ -106,11 +111,55 @@ def test_teleport_step_matches_ogbench():
     np.testing.assert_allclose(np.bincount(which, minlength=3) / 600, 1 / 3, atol=0.07)
 
 
+def test_success_radius_is_one_after_the_step(teleport_env, teleport_step):
+    """Success is |xy - goal| <= 1.0 (Euclidean), judged at the position after the step's
+    physics, as in the ogbench env; `done` latches it. Free corridor at cell (3, 2)."""
+    ref = _ogbench_env('teleport')
+    env, step = teleport_env, teleport_step
+    start = np.asarray(env.maze.ij_to_xy((3, 2)), np.float32)
+    still, down = np.zeros(2, np.float32), np.array([0.0, -1.0], np.float32)
+    cases = [  # (start, goal, action, success)
+        (start, start + [0.99, 0.0], still, True),
+        (start, start + [1.01, 0.0], still, False),
+        (start, start + [0.0, -0.99], still, True),
+        (start, start + [0.7, 0.7], still, True),      # 0.990 away
+        (start, start + [0.75, 0.75], still, False),   # 1.061 away, though within 1 on each axis
+        (start + [0.0, 1.15], start, down, True),      # 0.95 away after the step, 1.15 before it
+        (start + [0.0, 1.25], start, down, False),     # 1.05 after it
+    ]
+    for xy, goal, a, want in cases:
+        s1 = step(env.state_at(jax.random.PRNGKey(0), jnp.asarray(xy, jnp.float32), jnp.zeros(2),
+                               jnp.asarray(goal, jnp.float32)), jnp.asarray(a))
+        np.testing.assert_allclose(s1.data.qpos, xy + 0.2 * a, atol=1e-5)  # free motion: the step rule exactly
+        assert bool(s1.success) == bool(s1.done) == want, (xy, goal, a)
+        ref.reset(seed=0)
+        ref.set_state(np.asarray(xy, np.float64), np.zeros(2))
+        ref.set_goal(goal_xy=np.asarray(goal, np.float64))
+        _, _, _, _, info = ref.step(a)
+        assert info['success'] == float(want), (xy, goal, a)
+    # done stays set after the point leaves the goal; success is the step's own
+    s = env.state_at(jax.random.PRNGKey(0), jnp.asarray(start), jnp.zeros(2), jnp.asarray(start + [0.0, -0.9]))
+    s = step(step(s, jnp.asarray(down)), jnp.asarray(-down))
+    s = step(s, jnp.asarray(-down))
+    assert not bool(s.success) and bool(s.done)
+
+
 def test_walls_stop_the_point_and_free_motion_is_exact(scenarios):
     env, init, goal, (s0, s, (obs, success, qvel)) = scenarios
-    # pushed left into the wall of cell (1,0): the sphere (r 0.7) stays right of x = -2
-    x = np.asarray(obs[1, :, 0])
-    assert x.min() > -2.0 - 0.05 and x[-1] < -1.2
+    # Pushed left into the wall of cell (1,0), whose face is at x = -2: the sphere (r 0.7)
+    # moves freely (0.2 a step) to contact at x = -1.3, then rests there, pressed 0.043 into
+    # the soft contact, exactly where the ogbench env's C engine rests, with no drift along
+    # the wall.
+    x, y = np.asarray(obs[1, :, 0]), np.asarray(obs[1, :, 1])
+    np.testing.assert_allclose(x[:9], float(init[1, 0]) - 0.2 * np.arange(1, 10), atol=1e-4)
+    assert -1.3 - 0.05 < x.min() and abs(x[-1] - -1.343) < 2e-3, x
+    np.testing.assert_allclose(x[15:], x[-1], atol=1e-4)  # at rest against the face
+    np.testing.assert_allclose(y, float(init[1, 1]), atol=1e-5)
+    ref = _ogbench_env('teleport')
+    ref.reset(seed=0)
+    ref.set_state(np.asarray(init[1], np.float64), np.zeros(2))
+    ref_x = [ref.step(np.array([-1.0, 0.0]))[0][0] for _ in range(len(x))]
+    np.testing.assert_allclose(x, ref_x, atol=1e-3)
     # success: the goal 0.5 left of the start is reached and flagged
     assert bool(success[1].any())
     # free corridor: qpos += 0.2 * action exactly until the wall is near
