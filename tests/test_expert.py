@@ -215,8 +215,9 @@ def test_shipped_expert_walks_along_the_direction(rollouts):
     r = {k: v[6:] for k, v in rollouts.items() if v.ndim}  # the expert, deterministic
     assert not r['terminated'].any(), 'the expert fell over'
     along = np.einsum('etk,etk->et', r['xy1'] - r['xy0'], r['dir'])
-    assert (along.sum(1) > 0).all(), along.sum(1)   # displacement along the commanded directions
-    assert along.sum(1).mean() / (T * 0.1) > 0.2     # m/s
+    speed = along.sum(1) / (T * 0.1)                 # m/s along the commanded directions
+    # measured 1.3-1.8 per env, 1.5 on average; a zero policy moves ~0
+    assert (speed > 1.0).all() and speed.mean() > 1.2, speed
 
 
 def test_expert_file_round_trip(tmp_path):
