@@ -4,14 +4,18 @@ and bad input refused before anything compiles."""
 import dataclasses
 import json
 import os
+import types
 
+import flax
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_gcrl import checkpoint, config, data, runner
+from mjx_gcrl import checkpoint, config, data, evaluate, mazes, runner, trainer
 from mjx_gcrl.config import TrainConfig
-from mjx_gcrl.trainer import Trainer, make_train, seed_keys, trainer_for
+from mjx_gcrl.evaluate_run import _ogbench_eval
+from mjx_gcrl.trainer import Trainer, TrainState, eval_keys, make_train, seed_keys, trainer_for
 
 TINY = dict(env='pointmaze-tiny-navigate', batch_size=256, hidden_dims=(64, 64), eval_episodes=10,
             eval_episode_length=100, progress=False)
@@ -29,6 +33,13 @@ def test_tiny_maze_learns_in_one_program():
     success = np.asarray(evals['success'])  # [evals, seeds]
     assert success.shape == (1, 2)
     assert (success[-1] >= 0.8).all(), success
+    # Step 0 on the same tasks (the same evaluation keys, so the same starts and goals): the
+    # untrained seeds solve almost none of them.
+    untrained = tr.evaluate(tr.init(seed_keys(cfg), None), eval_keys(seed_keys(cfg), 3000))
+    before = np.asarray(untrained['success'])
+    assert (before <= 0.2).all() and (success[-1] >= before + 0.6).all(), (before, success)
+    per_task = np.asarray(evals['per_task'])[-1]  # [seeds, tasks]: every task is learnt
+    assert (per_task >= 0.5).all(), per_task
     assert np.isfinite(np.asarray(metrics['value/loss'])).all()
     assert int(states.step[0]) == 3000
     # The learned value is distance-like: higher next to the goal than across the maze.
@@ -47,6 +58,31 @@ def small_cfg(tiny_dataset_dir):
                        dataset_dir=tiny_dataset_dir, **{**TINY, 'eval_episodes': 2, 'eval_episode_length': 30})
 
 
+@pytest.fixture
+def cheap_eval(monkeypatch):
+    """The host-loop tests check chunks, checkpoints, resume and files, not rollouts, so the
+    Trainers they build get an evaluator without physics (nothing of MJX compiles): each task
+    scores 0.5 + 0.5 tanh(a . u), a the policy's action at the task's start and goal and u
+    the unit vector from the start to the goal; a continuous function of the trained
+    parameters, so equal numbers mean equal parameters. The Trainer cache is emptied before
+    and after, so no other test gets these Trainers."""
+    def make_evaluate(env, num_episodes, episode_length=None, mesh=None):
+        del num_episodes, episode_length, mesh
+
+        def run(policy, key):
+            init, goal = env.task_init, env.task_goal
+            a = jax.vmap(policy)(init, goal, jax.random.split(key, env.num_tasks))
+            u = (goal - init) / jnp.linalg.norm(goal - init, axis=-1, keepdims=True)
+            per_task = 0.5 + 0.5 * jnp.tanh(jnp.sum(a * u, -1))
+            return dict(success=per_task.mean(), per_task=per_task, steps=jnp.zeros(env.num_tasks))
+        return run
+
+    trainer._cached_trainer.cache_clear()
+    monkeypatch.setattr(evaluate, 'make_evaluate', make_evaluate)
+    yield
+    trainer._cached_trainer.cache_clear()
+
+
 def test_vmapped_seeds_equal_separate_runs(small_cfg, tiny_dataset_dir):
     ds = data.load_dataset(os.path.join(tiny_dataset_dir, 'pointmaze-tiny-navigate-v0.npz'))
     tr2 = trainer_for(small_cfg)
@@ -58,7 +94,7 @@ def test_vmapped_seeds_equal_separate_runs(small_cfg, tiny_dataset_dir):
         np.testing.assert_allclose(np.asarray(a)[1], np.asarray(b)[0], rtol=2e-4, atol=2e-5)
 
 
-def test_resume_gives_the_same_numbers(small_cfg, tmp_path, monkeypatch):
+def test_resume_gives_the_same_numbers(small_cfg, cheap_eval, tmp_path, monkeypatch):
     full = runner.train_run(dataclasses.replace(small_cfg, run_dir=str(tmp_path / 'full')), log=lambda *_: None)
 
     # Interrupt the second run right after its first checkpoint.
@@ -75,6 +111,7 @@ def test_resume_gives_the_same_numbers(small_cfg, tmp_path, monkeypatch):
     resumed = runner.train_run(TrainConfig(resume=cut, progress=False), log=lambda *_: None)
 
     assert resumed['per_seed'] == full['per_seed'] and resumed['step'] == full['step'] == 40
+    assert len(set(full['per_seed'])) == 2 and all(0 < x < 1 for x in full['per_seed'])  # not a vacuous 0 == 0
     read = lambda d, f: open(os.path.join(d, f)).read()
     assert read(cut, 'metrics.csv') == read(str(tmp_path / 'full'), 'metrics.csv')
     assert read(cut, 'eval.csv') == read(str(tmp_path / 'full'), 'eval.csv')
@@ -84,7 +121,7 @@ def test_resume_gives_the_same_numbers(small_cfg, tmp_path, monkeypatch):
     # eval.py's path: restore the latest checkpoint into a template and evaluate again
     from mjx_gcrl.evaluate_run import evaluate_run
     again = evaluate_run(cut)
-    assert again['step'] == 40 and again['backend'] == 'mjx' and len(again['per_seed']) == 2
+    assert again['step'] == 40 and again['backend'] == 'mjx' and again['per_seed'] == full['per_seed']
     assert os.path.isfile(os.path.join(cut, 'eval-mjx-40.json'))
     pytest.importorskip('ogbench')
     with pytest.raises(ValueError, match='no env pointmaze-tiny-v0'):
@@ -94,7 +131,7 @@ def test_resume_gives_the_same_numbers(small_cfg, tmp_path, monkeypatch):
         runner.train_run(dataclasses.replace(small_cfg, run_dir=cut), log=lambda *_: None)
 
 
-def test_interrupt_mid_chunk_saves_the_last_completed_chunk(small_cfg, tmp_path, monkeypatch):
+def test_interrupt_mid_chunk_saves_the_last_completed_chunk(small_cfg, cheap_eval, tmp_path, monkeypatch):
     """SIGTERM while the third chunk runs: no evaluation checkpoint exists yet, so the state
     after chunk 2 is checkpointed on the way out, and resuming from it gives the numbers of
     an uninterrupted run."""
@@ -126,7 +163,7 @@ def test_interrupt_mid_chunk_saves_the_last_completed_chunk(small_cfg, tmp_path,
     assert read(cut, 'eval.csv') == read(str(tmp_path / 'full'), 'eval.csv')
 
 
-def test_timed_checkpoints_between_evaluations(small_cfg, tmp_path):
+def test_timed_checkpoints_between_evaluations(small_cfg, cheap_eval, tmp_path):
     """checkpoint_interval_s: a chunk that ends that long after the last save saves too."""
     cfg = dataclasses.replace(small_cfg, train_steps=30, eval_interval=30, log_interval=10,
                               checkpoint_interval_s=1e-6, run_dir=str(tmp_path / 'run'))
@@ -174,16 +211,49 @@ def test_nan_during_training_stops_with_a_clear_error(small_cfg, tiny_dataset_di
     assert not os.path.exists(tmp_path / 'nan' / 'results.json')
 
 
-def test_policy_runs_in_ogbench_own_env():
-    """eval.py --ogbench: our policy drives the ogbench package's CPU env (one short episode per task)."""
+class _OracleAgent(flax.struct.PyTreeNode):
+    """An agent whose policy is the BFS oracle (evaluate.oracle_policy) for goals with y above
+    `min_goal_y`, and standing still for the others: a known result per task in any backend."""
+
+    tables: tuple
+    min_goal_y: jax.Array
+
+    @classmethod
+    def create(cls, maze, min_goal_y):
+        t = mazes.tables(maze)
+        return cls(tables=tuple(getattr(t, f.name) for f in dataclasses.fields(t)), min_goal_y=jnp.float32(min_goal_y))
+
+    def sample_actions(self, observations, goals, key=None, temperature=0.0):
+        t = mazes.MazeTables(*self.tables)
+        oracle = evaluate.oracle_policy(types.SimpleNamespace(tables=t, expert_action=lambda obs, d: d))
+        a = oracle(observations, goals, key)
+        return jnp.where(goals[1] > self.min_goal_y, a, jnp.zeros_like(a))
+
+
+def test_oracle_succeeds_alike_in_mjx_and_in_ogbench_env():
+    """eval.py --ogbench against the MJX evaluation train.py runs, with the same two
+    'seeds' of a known policy on pointmaze-medium: the BFS oracle on every task, and the
+    oracle only towards goals with y > 10 (tasks 1, 3, 4; standing still elsewhere). Both
+    backends give exactly that per task and episode: the tasks, their numbering, the goal
+    handed to the policy, the step rule and the success test agree."""
     pytest.importorskip('ogbench')
-    from mjx_gcrl.evaluate_run import _ogbench_eval
-    cfg = TrainConfig(env='pointmaze-medium-navigate', agent='hiql', hidden_dims=(16,), eval_episodes=1,
-                      eval_episode_length=20, progress=False)
+    cfg = TrainConfig(env='pointmaze-medium-navigate', agent='hiql', seeds=2, eval_episodes=2,
+                      eval_episode_length=250, hidden_dims=(8,), progress=False)
     tr = Trainer(cfg)
-    states = tr.init(seed_keys(cfg), None)
-    ev = _ogbench_eval(cfg, tr, states)
-    assert ev['per_task'].shape == (1, 5) and ((ev['per_task'] == 0) | (ev['per_task'] == 1)).all()
+    maze = tr.env.maze
+    goal_y = maze.ij_to_xy(maze.tasks[:, 1])[:, 1]
+    assert list(goal_y > 10) == [True, False, True, True, False]
+    agents = jax.tree.map(lambda *x: jnp.stack(x), _OracleAgent.create(maze, -100.0), _OracleAgent.create(maze, 10.0))
+    keys = seed_keys(cfg)
+    states = TrainState(agent=agents, key=keys, step=jnp.zeros(2, jnp.int32))
+    want = np.array([[1.0] * 5, (goal_y > 10).astype(float)])
+    mjx = jax.device_get(tr.evaluate(states, eval_keys(keys, 0)))
+    np.testing.assert_array_equal(mjx['per_task'], want)
+    np.testing.assert_allclose(mjx['success'], want.mean(1), rtol=1e-6)
+    assert (mjx['steps'][0] < 200).all(), mjx['steps']  # the oracle arrives with time to spare (measured 89-162)
+    og = _ogbench_eval(cfg, tr, states)
+    np.testing.assert_array_equal(og['per_task'], want)
+    np.testing.assert_allclose(og['success'], want.mean(1), rtol=1e-6)
 
 
 def test_antmaze_presets_and_trainer_shapes():
