@@ -105,8 +105,9 @@ def test_teleport_step_matches_ogbench(teleport_env, teleport_step):
             else:
                 np.testing.assert_allclose(xy, start - [0.0, 0.2], atol=1e-4)
     s = env.state_at(jax.random.PRNGKey(0), jnp.asarray(cases[0][0], jnp.float32), jnp.zeros(2), jnp.zeros(2))
-    exits = jax.jit(jax.vmap(lambda k: step(s.replace(key=k), jnp.asarray(down)).data.qpos[:2]))(
-        jax.random.split(jax.random.PRNGKey(1), 600))
+    # the single step compiled above, 600 times (a vmapped step would compile the physics again)
+    exits = [np.asarray(step(s.replace(key=k), jnp.asarray(down)).data.qpos[:2])
+             for k in jax.random.split(jax.random.PRNGKey(1), 600)]
     which = np.argmin(np.linalg.norm(np.asarray(exits)[:, None] - outs[None], axis=-1), axis=1)
     np.testing.assert_allclose(np.bincount(which, minlength=3) / 600, 1 / 3, atol=0.07)
 
