@@ -1,16 +1,34 @@
-"""Dataset generation speed: MJX collector (wall variants) vs the ogbench CPU env loop.
+"""Dataset generation speed: MJX collector (wall variants) vs the ogbench CPU env loop, and
+collection at scale (chunks written to disk) vs the single compiled call.
 
   python bench/bench_collect.py [--dataset pointmaze-medium-navigate] [--ogbench-steps 20000]
   python bench/bench_collect.py --dataset antmaze-large-navigate --walls local --ogbench-steps 2000
+  python bench/bench_collect.py --scale [--budget-s 560]    # one device command, table bench_collect_scale.md
 
 The ogbench baseline steps its env (random actions, no policy) in a Python loop on one
 core; its time for the whole dataset is extrapolated from --ogbench-steps steps. For the
 ant the MJX collector also runs the expert network at every step.
+
+--scale runs, each in its own process (so each peak memory is its own): the single
+compiled call on --single-episodes episodes of --point (the baseline), then `write_dataset`
+of --point-episodes of it (10x OGBench's pointmaze-medium-navigate by default) in chunks
+written to disk, then --ant-episodes of --ant (10M transitions) with what is left of
+--budget-s: stopped by SIGTERM at the budget, it reports the chunks it finished (the
+largest collection that fit) and their rate. Rates count the recorded steps of the chunks
+(validation and the last chunk's padding included), compilation excluded; peak device
+memory is XLA's allocator peak, peak host memory the process's maximum resident set.
 """
 
 import argparse
 import dataclasses
 import itertools
+import json
+import os
+import resource
+import shutil
+import signal
+import subprocess
+import sys
 import time
 
 import jax
@@ -34,7 +52,150 @@ def ogbench_steps_per_s(body, maze, steps):
     return steps / (time.perf_counter() - t0)
 
 
+def _peaks() -> dict:
+    stats = jax.local_devices()[0].memory_stats() or {}
+    return dict(peak_device_gib=round(stats['peak_bytes_in_use'] / 2 ** 30, 2) if 'peak_bytes_in_use' in stats else None,
+                peak_host_gib=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 2 ** 30, 2))
+
+
+def phase_single(dataset: str, episodes: int) -> dict:
+    """The single compiled call (the collector before chunking): every episode at once, in memory."""
+    recipe = collect.load_recipe(dataset)
+    env = make_env(EnvConfig(body=recipe.body, maze=recipe.maze))
+    idx = np.arange(episodes, dtype=np.int32)
+    fn = jax.jit(lambda s, i: collect.make_collect_episodes(env, recipe)(collect.episode_keys(s, 0 * i, i)))
+    t0 = time.perf_counter()
+    compiled = fn.lower(np.int32(0), idx).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(np.int32(0), idx))
+    t0 = time.perf_counter()
+    out = jax.device_get(compiled(np.int32(1), idx))
+    run_s = time.perf_counter() - t0
+    return dict(episodes=episodes, transitions=episodes * recipe.episode_steps, compile_s=round(compile_s, 1),
+                run_s=round(run_s, 2), rate=episodes * recipe.episode_steps / run_s, chunk_episodes=episodes,
+                chunks=1, out_mib=round(sum(v.nbytes for v in out.values()) / 2 ** 20), **_peaks())
+
+
+def phase_chunked(dataset: str, episodes: int, out_dir: str, chunk: int | None) -> dict:
+    """write_dataset in chunks to disk; SIGTERM stops it after its last finished chunk."""
+    shutil.rmtree(out_dir, ignore_errors=True)
+    recipe = collect.load_recipe(dataset)
+    times, compiled = [], []
+    real_put = collect.chunkstore.ChunkStore.put
+
+    def put(self, c, arrays):  # a chunk is on disk: its time
+        digest = real_put(self, c, arrays)
+        times.append(time.perf_counter())
+        return digest
+    collect.chunkstore.ChunkStore.put = put
+
+    def log(msg):
+        if msg.startswith('compiled'):
+            compiled.append(time.perf_counter())
+        print(msg, flush=True)
+    t0 = time.perf_counter()
+    info = dict(episodes=episodes)
+    try:
+        card = collect.write_dataset(dataset, out_dir, num_episodes=episodes, chunk_episodes=chunk, output='npz',
+                                     log=log)
+        ch = card['chunking']
+        info.update(card['timing'], chunk_episodes=ch['chunk_episodes'], chunks=ch['num_chunks'],
+                    estimate_gib=round(-(-ch['chunk_episodes'] // ch['devices']) * ch['episode_bytes'] / 2 ** 30, 2))
+    except KeyboardInterrupt:
+        manifest = collect.chunkstore.read_manifest(collect.chunkstore.partial_dir(out_dir, collect.file_stem(dataset)))
+        info.update(stopped_at_budget=True, chunk_episodes=manifest['chunk_episodes'], chunks=len(times))
+        if compiled:
+            info['compile_s'] = round(compiled[0] - t0, 1)
+    rows = len(times) * info['chunk_episodes'] * recipe.episode_steps  # computed, padding included
+    if times and compiled:
+        info['collect_s'] = round(times[-1] - compiled[0], 1)
+        info['rate'] = rows / (times[-1] - compiled[0])
+    info['transitions'] = min(len(times) * info['chunk_episodes'], episodes + max(1, episodes // 10)) * recipe.episode_steps
+    info['wall_s'] = round(time.perf_counter() - t0, 1)
+    info.update(_peaks())
+    return info
+
+
+def _phase_main(argv):
+    kind, dataset, episodes, out_dir, chunk = argv
+    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt('budget')))
+    if kind == 'single':
+        res = phase_single(dataset, int(episodes))
+    else:
+        res = phase_chunked(dataset, int(episodes), out_dir, int(chunk) or None)
+    print('RESULT ' + json.dumps(res), flush=True)
+
+
+def _run_phase(args, timeout_s):
+    """Runs one phase in a child process; SIGTERM at timeout_s (a chunked phase then reports
+    what it finished). Returns its result dict (None if it gave none)."""
+    cmd = [sys.executable, os.path.abspath(__file__), '--phase', *map(str, args)]
+    print('+', ' '.join(cmd[2:]), f'(budget {timeout_s:.0f} s)', flush=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=dict(os.environ, PYTHONPATH=os.pathsep.join(
+                                [os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                                 os.environ.get('PYTHONPATH', '')])))
+    result, deadline, lines = None, time.time() + timeout_s, []
+    import threading
+
+    def read():
+        for line in proc.stdout:
+            lines.append(line)
+            if 'warp' not in line.lower():
+                print('   ', line.rstrip(), flush=True)
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    while proc.poll() is None and time.time() < deadline:
+        time.sleep(0.2)
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    reader.join(timeout=10)
+    for line in lines:
+        if line.startswith('RESULT '):
+            result = json.loads(line[len('RESULT '):])
+    return result
+
+
+def scale(a):
+    t_start = time.time()
+    out = a.out_dir
+    rows = []
+    point = collect.load_recipe(a.point)
+    single = _run_phase(['single', a.point, a.single_episodes, '-', 0], a.budget_s / 4)
+    chunked = _run_phase(['chunked', a.point, a.point_episodes, os.path.join(out, 'point'), a.point_chunk or 0],
+                         a.budget_s - (time.time() - t_start) - 60)
+    ant = collect.load_recipe(a.ant)
+    left = a.budget_s - (time.time() - t_start)
+    ant_res = _run_phase(['chunked', a.ant, a.ant_episodes, os.path.join(out, 'ant'), a.ant_chunk or 0], left)
+    shutil.rmtree(out, ignore_errors=True)
+    base = single['rate'] if single else None
+
+    def row(name, r, steps):
+        if r is None:
+            return [name, '-', '-', '-', '-', '-', '-', '-', '-', 'no result']
+        return [name, f'{r["transitions"] / 1e6:.2f}M', f'{r["chunk_episodes"]} x {r["chunks"]}',
+                f'{r["compile_s"]:.0f}' if r.get('compile_s') is not None else '-',
+                f'{r.get("collect_s", r.get("run_s", 0)):.1f}' if r.get('collect_s', r.get('run_s')) else '-',
+                f'{r["rate"]:,.0f}' if r.get('rate') else '-',
+                f'{r["rate"] / base:.2f}x' if base and r.get('rate') and steps == point.episode_steps else '-',
+                r['peak_device_gib'] if r['peak_device_gib'] is not None else '-', r['peak_host_gib'],
+                ('stopped at the budget' if r.get('stopped_at_budget') else
+                 f'finish {r.get("finish_s", 0):.1f} s; formula {r.get("estimate_gib", "-")} GiB') if 'chunks' in r else '']
+    rows.append(row(f'{a.point} single call (baseline)', single, point.episode_steps))
+    rows.append(row(f'{a.point} chunks to disk', chunked, point.episode_steps))
+    rows.append(row(f'{a.ant} chunks to disk', ant_res, ant.episode_steps))
+    table(f'Collection at scale on {jax.devices()[0].device_kind} ({time.time() - t_start:.0f} s)',
+          ['collection', 'transitions', 'chunk x chunks', 'compile s', 'collect s', 'transitions/s', 'vs single',
+           'peak device GiB', 'peak host GiB', 'note'], rows, 'bench_collect_scale.md')
+
+
 def main():
+    if sys.argv[1:2] == ['--phase']:
+        return _phase_main(sys.argv[2:])
     p = argparse.ArgumentParser()
     p.add_argument('--dataset', default='pointmaze-medium-navigate')
     p.add_argument('--ogbench-steps', type=int, default=20000)
@@ -45,7 +206,19 @@ def main():
     p.add_argument('--steps', type=int, default=None, help='override the episode length (time scales linearly)')
     p.add_argument('--solvers', nargs='+', default=['default'],
                    help="MJX solver budgets 'iterations:ls_iterations' ('default': the body's; OGBench's XML: 100:50)")
+    p.add_argument('--scale', action='store_true', help='collection at scale (see the docstring)')
+    p.add_argument('--point', default='pointmaze-medium-navigate')
+    p.add_argument('--single-episodes', type=int, default=1000, help='the single call (1M transitions)')
+    p.add_argument('--point-episodes', type=int, default=10000, help='10x OGBench: 10M transitions (+1M val)')
+    p.add_argument('--point-chunk', type=int, default=None, help='chunk size (default: the device-memory formula)')
+    p.add_argument('--ant', default='antmaze-large-navigate')
+    p.add_argument('--ant-episodes', type=int, default=10000, help='10M transitions (+1M val)')
+    p.add_argument('--ant-chunk', type=int, default=None)
+    p.add_argument('--budget-s', type=float, default=560)
+    p.add_argument('--out-dir', default='/tmp/bench_collect_scale')
     a = p.parse_args()
+    if a.scale:
+        return scale(a)
     recipe = collect.load_recipe(a.dataset)
     if a.steps:
         recipe = dataclasses.replace(recipe, episode_steps=a.steps)

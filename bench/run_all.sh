@@ -4,6 +4,7 @@
 #   bash bench/run_all.sh            # collect, train, eval, a kernel profile of training: ~7 min on an H100
 #   bash bench/run_all.sh protocol   # the full protocol, as many updates as PROTOCOL_STEPS says (PROTOCOL_AGENTS, _SEEDS, _DTYPE)
 #   bash bench/run_all.sh eval       # evaluation split into its parts (seed vmap, policy, physics): ~5 min
+#   bash bench/run_all.sh scale      # collection at scale: 10M point transitions in chunks to disk vs the 1M single call, 10M ant (~9.5 min)
 #   bash bench/run_all.sh ant        # ant parity (float32 matmuls), 1M ant collection, expert + oracle success
 #   bash bench/run_all.sh fused      # bar 2: the frozen passes as fused kernels, alone and in the update, then a profile (~8 min)
 #   bash bench/run_all.sh train      # bar 2: TRAIN_CONFIGS beside the host loop, then a kernel profile (PROFILE_OPTIONS, e.g. foldout; default: the default program) (~4 min)
@@ -75,6 +76,12 @@ if [ "${1:-}" = ant ]; then
   run 90 bench/bench_ant.py --layouts medium --batch 1024 --walls local --ogbench-steps 1000 --steps 20 --diagnose
   run 150 bench/bench_collect.py --dataset antmaze-large-navigate --walls local --ogbench-steps 1000 --repeats 1
   run 200 bench/bench_oracle.py --layouts large giant --episodes 50
+  exit
+fi
+if [ "${1:-}" = scale ]; then
+  # collection at scale: the 1M single call, 10x pointmaze-medium-navigate in chunks to disk,
+  # antmaze-large-navigate at 10M in what is left of the budget (each phase its own process)
+  run 590 bench/bench_collect.py --scale --budget-s 550
   exit
 fi
 if [ "${1:-}" = fused ]; then

@@ -11,6 +11,11 @@ File layout (OGBench's): one `.npz` per split, `NAME.npz` and `NAME-val.npz`, ho
 has no action that leads anywhere, so it only survives as the `next_observations` of the
 step before it, and an episode of L steps gives L-1 transitions.
 
+A dataset too large for one `.npz` is a list of shards (each an OGBench `.npz` of whole
+episodes) named by a small index, `NAME.index.json` (and `NAME-val.index.json`):
+`load_dataset` reads an index as the one dataset its shards make in order, and
+`merge_shards` writes them into the single `.npz` that OGBench's loader reads.
+
 `sample` is OGBench's GCDataset/HGCDataset relabelling written with jax.random, so a whole
 training step (sampling included) can be jitted and vmapped over seeds. Indices are
 int32: datasets up to 2**31 rows.
@@ -18,7 +23,10 @@ int32: datasets up to 2**31 rows.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import hashlib
+import json
 import os
 import pickle
 import secrets
@@ -264,9 +272,243 @@ def dataset_from_arrays(arrays: Mapping[str, np.ndarray]) -> Dataset:
     return Dataset(**{k: jnp.asarray(v) for k, v in t.items()})
 
 
-def load_dataset(path: str | os.PathLike) -> Dataset:
-    """`load_npz` then `dataset_from_arrays`."""
+def load_dataset(path: str | os.PathLike, verify: bool = True) -> Dataset:
+    """`load_npz` then `dataset_from_arrays`; an index (`*.index.json`) loads its shards as
+    one dataset (each shard's checksum checked first with `verify`)."""
+    if is_index(path):
+        return Dataset(**{k: jnp.asarray(v) for k, v in index_transitions(path, verify).items()})
     return dataset_from_arrays(load_npz(path))
+
+
+# ----------------------------------------------------------------------------------------
+# Host side: checksums, .npz files written a member at a time, shard indexes
+
+INDEX_SUFFIX = '.index.json'
+INDEX_FORMAT = 'mjx_gcrl-shards-1'
+
+
+def checksum(arrays: Mapping[str, np.ndarray]) -> str:
+    """sha256 of the contents: each key (sorted) and its array's C-order bytes. The same for
+    an .npz and for its rows split over shards (`save_npz_concat` computes it while writing)."""
+    h = hashlib.sha256()
+    for k in sorted(arrays):
+        h.update(k.encode())
+        h.update(np.ascontiguousarray(arrays[k]).tobytes())
+    return h.hexdigest()
+
+
+def npz_members(path: str | os.PathLike) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """{key: (shape, dtype)} of an .npz, read from the members' headers (no array data)."""
+    out = {}
+    with zipfile.ZipFile(path) as z:
+        for name in z.namelist():
+            with z.open(name) as f:
+                read = (np.lib.format.read_array_header_1_0 if np.lib.format.read_magic(f) == (1, 0)
+                        else np.lib.format.read_array_header_2_0)
+                shape, _, dtype = read(f)
+            out[name[:-len('.npy')] if name.endswith('.npy') else name] = (tuple(shape), dtype)
+    return out
+
+
+def _stream_members(parts, member=None) -> str:
+    """The running `checksum` of the row-wise concatenation of `parts`, key by key (sorted),
+    reading one member of one part at a time; with `member(key, shape, dtype)`, a context
+    that receives each key's bytes in order, they are written there too."""
+    members = npz_members(parts[0][0])
+    rows = sum(stop - start for _, start, stop in parts)
+    h = hashlib.sha256()
+    for key in sorted(members):
+        shape, dtype = members[key]
+        h.update(key.encode())
+        with (member(key, (rows, *shape[1:]), dtype) if member else contextlib.nullcontext()) as out:
+            for src, start, stop in parts:
+                with np.load(src, allow_pickle=False) as z:
+                    a = np.ascontiguousarray(z[key][start:stop], dtype=dtype)
+                if a.shape[1:] != shape[1:]:
+                    raise DatasetError(f'{src}: {key!r} rows have shape {a.shape[1:]}, the first part\'s {shape[1:]}')
+                h.update(a.data)
+                out and out.write(a.data)
+    return h.hexdigest()
+
+
+def concat_checksum(parts: list[tuple[str | os.PathLike, int, int]]) -> str:
+    """`checksum` of rows [start, stop) of each part (an .npz path) one after the other,
+    reading one member of one part at a time."""
+    return _stream_members(parts)
+
+
+def save_npz_concat(path: str | os.PathLike, parts: list[tuple[str | os.PathLike, int, int]]) -> str:
+    """Writes rows [start, stop) of each part (an .npz path) one after the other into one
+    uncompressed .npz at exactly `path`, atomically as `save_npz` does. One member of one
+    part is in host memory at a time, so the file may exceed host memory. Returns the
+    contents' `checksum` (the parts are not validated again: they were when written)."""
+    path = Path(path)
+    if not parts:
+        raise ValueError(f'{path}: nothing to write (no parts)')
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f'.{path.name}.{secrets.token_hex(6)}.tmp'
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        with os.fdopen(fd, 'wb') as f:
+            with zipfile.ZipFile(f, 'w', zipfile.ZIP_STORED, allowZip64=True) as z:
+                @contextlib.contextmanager
+                def member(key, shape, dtype):
+                    with z.open(key + '.npy', 'w', force_zip64=True) as m:
+                        np.lib.format.write_array_header_2_0(m, dict(
+                            descr=np.lib.format.dtype_to_descr(dtype), fortran_order=False, shape=shape))
+                        yield m
+                digest = _stream_members(parts, member)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+    return digest
+
+
+def is_index(path: str | os.PathLike) -> bool:
+    return str(path).endswith(INDEX_SUFFIX)
+
+
+def write_index(path: str | os.PathLike, index: dict) -> None:
+    """Writes a shard index atomically. `index`: name, split, episodes, rows, sha256 (of the
+    merged contents), shapes, and shards: [{file (relative to the index's directory),
+    episodes, rows, sha256}] in row order."""
+    path = Path(path)
+    tmp = path.parent / f'.{path.name}.{secrets.token_hex(6)}.tmp'
+    with open(tmp, 'w') as f:
+        json.dump(dict(format=INDEX_FORMAT, **index), f, indent=1)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def read_index(path: str | os.PathLike) -> dict:
+    """A shard index, with each shard's `path` resolved; raises DatasetError if the index is
+    unreadable, of another format, or a shard is missing."""
+    path = Path(path)
+    try:
+        with open(path) as f:
+            index = json.load(f)
+    except (OSError, ValueError) as e:
+        raise DatasetError(f'cannot read the shard index {str(path)!r}: {type(e).__name__}: {e}. '
+                           f'{_collect_hint(path)}') from e
+    if not isinstance(index, dict) or index.get('format') != INDEX_FORMAT:
+        raise DatasetError(f'{str(path)!r} is not a shard index of format {INDEX_FORMAT!r}')
+    for shard in index['shards']:
+        shard['path'] = path.parent / shard['file']
+        if not shard['path'].is_file():
+            raise DatasetError(f'{str(path)!r} lists the shard {shard["file"]!r}, which does not exist. '
+                               f'{_collect_hint(path)}')
+    return index
+
+
+def _index_name(path) -> str:
+    name = Path(path).name
+    return name[:-len(INDEX_SUFFIX)] + '.npz' if name.endswith(INDEX_SUFFIX) else name
+
+
+def load_shard(shard: dict, verify: bool = True) -> dict[str, np.ndarray]:
+    """One shard of a `read_index` index, validated, its checksum checked with `verify`."""
+    arrays = load_npz(shard['path'])
+    if len(arrays['terminals']) != shard['rows']:
+        raise DatasetError(f'{str(shard["path"])!r} has {len(arrays["terminals"])} rows; its index says '
+                           f'{shard["rows"]}. {_collect_hint(shard["path"])}')
+    if verify and checksum(arrays) != shard['sha256']:
+        raise DatasetError(f'{str(shard["path"])!r}: the contents do not match the checksum in its index '
+                           f'(corrupt?). {_collect_hint(shard["path"])}')
+    return arrays
+
+
+def index_transitions(path: str | os.PathLike, verify: bool = True) -> dict[str, np.ndarray]:
+    """The Dataset fields (numpy) of every shard of an index, in order, as one dataset:
+    shard k's trajectory ends are offset by the transitions before it. Host memory holds
+    the result and one shard."""
+    index = read_index(path)
+    sizes = [s['rows'] - s['episodes'] for s in index['shards']]
+    out, at = None, 0
+    for shard, size in zip(index['shards'], sizes):
+        t = transitions_from_arrays(load_shard(shard, verify))
+        if out is None:
+            out = {k: np.empty((sum(sizes), *v.shape[1:]), v.dtype) for k, v in t.items()}
+        t['traj_end'] = t['traj_end'] + np.int32(at)
+        for k, v in t.items():
+            out[k][at:at + size] = v
+        at += size
+    return out
+
+
+def merge_shards(index_path: str | os.PathLike, out_path: str | os.PathLike | None = None) -> Path:
+    """The shards of an index as one OGBench .npz (default: beside the index, NAME.npz for
+    NAME.index.json), written a member at a time; its checksum is checked against the index."""
+    index = read_index(index_path)
+    out = Path(out_path) if out_path else Path(index_path).parent / _index_name(index_path)
+    got = save_npz_concat(out, [(s['path'], 0, s['rows']) for s in index['shards']])
+    if got != index['sha256']:
+        out.unlink(missing_ok=True)
+        raise DatasetError(f'merging {str(index_path)!r} gave contents of checksum {got[:12]}..., not the '
+                           f'index\'s {index["sha256"][:12]}...: a shard changed since it was written')
+    return out
+
+
+def dataset_size(path: str | os.PathLike) -> dict[str, int]:
+    """rows, transitions, obs_dim and act_dim of an .npz or an index, without reading the
+    observations (an .npz's terminals are read to count its episodes)."""
+    if is_index(path):
+        index = read_index(path)
+        rows, episodes = index['rows'], index['episodes']
+        shapes = index['shapes']
+        obs_dim, act_dim = shapes['observations'][-1], shapes['actions'][-1]
+    else:
+        if not Path(path).is_file():
+            raise DatasetError(f'dataset file {str(path)!r} does not exist. {_collect_hint(path)}')
+        members = npz_members(path)
+        rows = members['terminals'][0][0]
+        obs_dim, act_dim = members['observations'][0][-1], members['actions'][0][-1]
+        with np.load(path, allow_pickle=False) as f:
+            episodes = int(np.count_nonzero(f['terminals']))
+    return dict(rows=int(rows), transitions=int(rows - episodes), obs_dim=int(obs_dim), act_dim=int(act_dim))
+
+
+# ----------------------------------------------------------------------------------------
+# Device memory: what a device-resident Dataset takes
+
+DATASET_DEVICE_FRACTION = 0.85
+"""The share of a device's memory (XLA's limit) a dataset may take; the rest holds the
+agents, their optimiser state and one batch's activations."""
+
+
+def bytes_per_transition(obs_dim: int, act_dim: int) -> int:
+    """Device bytes of one transition of a Dataset: observations and next_observations
+    (float32 [obs_dim] each), actions (float32 [act_dim]), terminals (float32), traj_end (int32)."""
+    return 4 * (2 * obs_dim + act_dim) + 4 + 4
+
+
+def max_transitions(obs_dim: int, act_dim: int, device_bytes: int) -> int:
+    """The most transitions whose Dataset fits a device with `device_bytes` of memory
+    (DATASET_DEVICE_FRACTION of it), and int32 indices (2**31 - 1)."""
+    return min(int(DATASET_DEVICE_FRACTION * device_bytes) // bytes_per_transition(obs_dim, act_dim), 2 ** 31 - 1)
+
+
+def check_fits_device(transitions: int, obs_dim: int, act_dim: int, device_bytes: int | None,
+                      what: str = 'the dataset') -> None:
+    """Raises DatasetError if `transitions` of these dims do not fit `max_transitions`."""
+    need = transitions * bytes_per_transition(obs_dim, act_dim)
+    if transitions > 2 ** 31 - 1:
+        raise DatasetError(f'{what} has {transitions:,} transitions; the sampler\'s int32 indices address '
+                           f'at most {2 ** 31 - 1:,}. Train on its shards in rotation.')
+    if device_bytes is None or transitions <= max_transitions(obs_dim, act_dim, device_bytes):
+        return
+    raise DatasetError(
+        f'{what} does not fit on the device: {transitions:,} transitions x '
+        f'{bytes_per_transition(obs_dim, act_dim)} B ({obs_dim}-d observations, {act_dim}-d actions, float32) '
+        f'= {need / 2 ** 30:.2f} GiB on every device, over the {DATASET_DEVICE_FRACTION:.0%} of its '
+        f'{device_bytes / 2 ** 30:.2f} GiB that a dataset may take; at most '
+        f'{max_transitions(obs_dim, act_dim, device_bytes):,} transitions fit. Use a smaller dataset, '
+        'or train on its shards in rotation.')
 
 
 # ----------------------------------------------------------------------------------------

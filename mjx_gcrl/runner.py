@@ -78,14 +78,30 @@ def atomic_write(path: str, text: str) -> None:
 
 
 def ensure_dataset(cfg: TrainConfig, log=print) -> str:
-    path = os.path.join(cfg.dataset_dir, collect.file_stem(cfg.env) + '.npz')
-    if not os.path.isfile(path):
+    """The training file (NAME-v0.npz, or the shard index NAME-v0.index.json) in
+    cfg.dataset_dir, generated there first if neither exists."""
+    path = collect.dataset_path(cfg.dataset_dir, cfg.env)
+    if path is None:
+        path = os.path.join(cfg.dataset_dir, collect.file_stem(cfg.env) + '.npz')
         if jax.process_count() > 1:
             raise FileNotFoundError(f'{path} not found; with several hosts generate it first (python collect.py '
                                     f'--dataset {cfg.env} --out-dir {cfg.dataset_dir}) where every host can read it')
         log(f'{path} not found: generating it with MJX (collect.py --dataset {cfg.env})')
         collect.write_dataset(cfg.env, cfg.dataset_dir, num_episodes=cfg.num_episodes, log=log, devices=cfg.devices)
-    return path
+        path = collect.dataset_path(cfg.dataset_dir, cfg.env)
+    return str(path)
+
+
+def check_dataset_fits(path: str, log=print) -> dict:
+    """Refuses (DatasetError, with the figures) a dataset whose transitions do not fit every
+    device's memory (data.max_transitions), before anything is loaded or compiled."""
+    size = data.dataset_size(path)
+    device_bytes = sharding.device_memory()
+    data.check_fits_device(size['transitions'], size['obs_dim'], size['act_dim'], device_bytes, path)
+    per = data.bytes_per_transition(size['obs_dim'], size['act_dim'])
+    log(f'{path}: {size["transitions"]:,} transitions x {per} B = {size["transitions"] * per / 2 ** 30:.2f} GiB '
+        f'on each device (of {device_bytes / 2 ** 30:.1f} GiB)')
+    return size
 
 
 def _truncate_csv(path: str, max_step: int) -> None:
@@ -143,7 +159,9 @@ def train_run(cfg: TrainConfig, log=print) -> dict:
     os.makedirs(run_dir, exist_ok=True)
     cfg = dataclasses.replace(cfg, run_dir=run_dir)
 
-    ds = data.load_dataset(ensure_dataset(cfg, log))
+    path = ensure_dataset(cfg, log)
+    check_dataset_fits(path, log)
+    ds = data.load_dataset(path)
     tr = trainer_for(cfg, int(ds.observations.shape[-1]), int(ds.actions.shape[-1]))
     if not resuming:
         atomic_write(os.path.join(run_dir, 'config.json'), json.dumps(dict(

@@ -109,6 +109,20 @@ def pad_leading(tree, multiple: int):
     return jax.tree.map(one, tree)
 
 
+def host_memory() -> int:
+    """Physical memory of this host, in bytes."""
+    return os.sysconf('SC_PAGE_SIZE') * os.sysconf('SC_PHYS_PAGES')
+
+
+def device_memory(device=None) -> int:
+    """Bytes XLA may allocate on `device` (default: this process's first): the allocator's
+    limit on a GPU or TPU (75% of the card under XLA's default preallocation); on the CPU,
+    which has no such limit, the host's physical memory."""
+    device = device or jax.local_devices()[0]
+    stats = device.memory_stats() if hasattr(device, 'memory_stats') else None
+    return int(stats['bytes_limit']) if stats and 'bytes_limit' in stats else host_memory()
+
+
 def initialize_distributed() -> None:
     """`jax.distributed.initialize()` for a multi-host run; call it before anything touches a
     device. jax reads the coordinator from JAX_COORDINATOR_ADDRESS (and finds everything itself

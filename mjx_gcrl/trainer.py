@@ -151,7 +151,8 @@ def make_train(cfg: TrainConfig, collect_dataset: bool = True, num_episodes: int
         if dataset is None:
             if not collect_dataset:
                 raise ValueError('make_train: pass a dataset or set collect_dataset=True')
-            rec = collector(jax.random.split(jax.random.PRNGKey(tr.recipe.seed), n_eps))
+            idx = jnp.arange(n_eps, dtype=jnp.int32)  # the training file's episodes (collect.episode_keys)
+            rec = collector(collect.episode_keys(tr.recipe.seed, jnp.zeros_like(idx), idx))
             dataset = dataset_from_episodes(jax.tree.map(lambda x: x[:n_eps], rec))
         dataset = sharding.constrain_replicated(dataset, tr.mesh)
         states = tr._init(keys, tr.geometry(dataset))

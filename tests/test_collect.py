@@ -163,14 +163,14 @@ def test_explore_collector_draws_a_new_random_direction_every_few_steps():
     assert np.linalg.norm(first.reshape(-1, 2).mean(0)) < 0.1
 
 
-def test_val_file_has_its_own_seed_and_is_deterministic(tiny_dataset_dir, tmp_path, monkeypatch):
-    """The validation file is collected with the card's seed + 1, the training file with the
-    seed: a collection from seed + 1 is the validation file, bit for bit, and a second
-    collection writes the same files. Checked on the step-rule env (the seeding is the
-    collector's, not the physics')."""
+def test_val_file_has_its_own_stream_and_is_deterministic(tiny_dataset_dir, tmp_path, monkeypatch):
+    """The validation episodes are the card's seed's second stream (collect.KEYS), not the
+    training episodes; a second collection writes the same files, and the in-memory
+    collector gives them too. Checked on the step-rule env (the seeding is the collector's,
+    not the physics')."""
     stem = os.path.join(tiny_dataset_dir, 'pointmaze-tiny-navigate-v0')
     card = json.load(open(stem + '.card.json'))
-    assert (card['seed'], card['val_seed']) == (0, 1)
+    assert (card['seed'], card['keys'], card['val_episodes']) == (0, collect.KEYS, 4)
     train, val = data.load_npz(stem + '.npz'), data.load_npz(stem + '-val.npz')
     assert not np.allclose(val['observations'][:201], train['observations'][:201])
 
@@ -178,17 +178,17 @@ def test_val_file_has_its_own_seed_and_is_deterministic(tiny_dataset_dir, tmp_pa
     recipe = dataclasses.replace(collect.load_recipe('pointmaze-tiny-navigate'), episode_steps=21)
     cards = [collect.write_dataset('pointmaze-tiny-navigate', str(tmp_path / d), num_episodes=10, recipe=recipe,
                                    log=lambda *_: None) for d in ('a', 'b')]
-    assert cards[0]['files'] == cards[1]['files'] and cards[0]['val_seed'] == 1
+    assert cards[0]['files'] == cards[1]['files'] and cards[0]['val_episodes'] == 1
     files = [{split: data.load_npz(tmp_path / d / f'pointmaze-tiny-navigate-v0{split}.npz') for split in ('', '-val')}
              for d in ('a', 'b')]
     for split in ('', '-val'):
         for k in files[0][split]:
             np.testing.assert_array_equal(files[0][split][k], files[1][split][k])
     env = _StepRuleEnv(EnvConfig(maze='tiny'))
-    # 1 + 10 episodes from seed 1: the first is the validation file (the same compiled program)
-    from_next_seed, _ = collect.collect(recipe, env, num_episodes=1, seed=1, val_episodes=10)
-    for k in from_next_seed:
-        np.testing.assert_array_equal(files[0]['-val'][k], from_next_seed[k], err_msg=k)
+    in_memory = collect.collect(recipe, env, num_episodes=10, val_episodes=1)
+    for split, arrays in zip(('', '-val'), in_memory):
+        for k in arrays:
+            np.testing.assert_array_equal(files[0][split][k], arrays[k], err_msg=k)
     assert not np.allclose(files[0]['-val']['observations'], files[0]['']['observations'][:21])
 
 
