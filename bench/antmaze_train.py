@@ -90,7 +90,8 @@ def main():
     recipe = tr0.recipe
     n_eps = a.num_episodes or recipe.num_episodes
     collector = jax.jit(collect.make_collect(tr0.env, recipe, tr0.mesh))
-    ckeys = jax.random.split(jax.random.PRNGKey(recipe.seed), n_eps)
+    idx = jnp.arange(n_eps, dtype=jnp.int32)  # the episodes of the dataset file (collect.episode_keys)
+    ckeys = collect.episode_keys(recipe.seed, jnp.zeros_like(idx), idx)
     t0 = time.perf_counter()
     compiled = collector.lower(ckeys).compile()
     t_comp = time.perf_counter() - t0

@@ -499,7 +499,7 @@ def check_fits_device(transitions: int, obs_dim: int, act_dim: int, device_bytes
     need = transitions * bytes_per_transition(obs_dim, act_dim)
     if transitions > 2 ** 31 - 1:
         raise DatasetError(f'{what} has {transitions:,} transitions; the sampler\'s int32 indices address '
-                           f'at most {2 ** 31 - 1:,}. Train on its shards in rotation.')
+                           f'at most {2 ** 31 - 1:,}. Collect fewer episodes (--num-episodes).')
     if device_bytes is None or transitions <= max_transitions(obs_dim, act_dim, device_bytes):
         return
     raise DatasetError(
@@ -507,8 +507,8 @@ def check_fits_device(transitions: int, obs_dim: int, act_dim: int, device_bytes
         f'{bytes_per_transition(obs_dim, act_dim)} B ({obs_dim}-d observations, {act_dim}-d actions, float32) '
         f'= {need / 2 ** 30:.2f} GiB on every device, over the {DATASET_DEVICE_FRACTION:.0%} of its '
         f'{device_bytes / 2 ** 30:.2f} GiB that a dataset may take; at most '
-        f'{max_transitions(obs_dim, act_dim, device_bytes):,} transitions fit. Use a smaller dataset, '
-        'or train on its shards in rotation.')
+        f'{max_transitions(obs_dim, act_dim, device_bytes):,} transitions fit (training keeps the whole '
+        'dataset on every device). Collect fewer episodes (--num-episodes), or use a device with more memory.')
 
 
 # ----------------------------------------------------------------------------------------
