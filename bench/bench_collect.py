@@ -100,17 +100,19 @@ def phase_chunked(dataset: str, episodes: int, out_dir: str, chunk: int | None) 
                                      log=log)
         ch = card['chunking']
         info.update(card['timing'], chunk_episodes=ch['chunk_episodes'], chunks=ch['num_chunks'],
-                    estimate_gib=round(-(-ch['chunk_episodes'] // ch['devices']) * ch['episode_bytes'] / 2 ** 30, 2))
+                    estimate_gib=-(-ch['chunk_episodes'] // ch['devices']) * ch['episode_bytes'] / 2 ** 30)
     except KeyboardInterrupt:
-        manifest = collect.chunkstore.read_manifest(collect.chunkstore.partial_dir(out_dir, collect.file_stem(dataset)))
-        info.update(stopped_at_budget=True, chunk_episodes=manifest['chunk_episodes'], chunks=len(times))
+        partial = collect.chunkstore.partial_dir(out_dir, collect.file_stem(dataset))
+        info.update(stopped_at_budget=True, chunk_episodes=collect.chunkstore.read_manifest(partial)['chunk_episodes'],
+                    chunks=len(list(partial.glob('chunk-*.sha256'))))  # on disk (the last one may be untimed)
         if compiled:
             info['compile_s'] = round(compiled[0] - t0, 1)
     rows = len(times) * info['chunk_episodes'] * recipe.episode_steps  # computed, padding included
     if times and compiled:
         info['collect_s'] = round(times[-1] - compiled[0], 1)
         info['rate'] = rows / (times[-1] - compiled[0])
-    info['transitions'] = min(len(times) * info['chunk_episodes'], episodes + max(1, episodes // 10)) * recipe.episode_steps
+    info['transitions'] = min(info['chunks'] * info['chunk_episodes'], episodes + max(1, episodes // 10)) \
+        * recipe.episode_steps
     info['wall_s'] = round(time.perf_counter() - t0, 1)
     info.update(_peaks())
     return info
@@ -164,30 +166,31 @@ def scale(a):
     t_start = time.time()
     out = a.out_dir
     rows = []
-    point = collect.load_recipe(a.point)
     single = _run_phase(['single', a.point, a.single_episodes, '-', 0], a.budget_s / 4)
     chunked = _run_phase(['chunked', a.point, a.point_episodes, os.path.join(out, 'point'), a.point_chunk or 0],
                          a.budget_s - (time.time() - t_start) - 60)
-    ant = collect.load_recipe(a.ant)
     left = a.budget_s - (time.time() - t_start)
     ant_res = _run_phase(['chunked', a.ant, a.ant_episodes, os.path.join(out, 'ant'), a.ant_chunk or 0], left)
     shutil.rmtree(out, ignore_errors=True)
     base = single['rate'] if single else None
 
-    def row(name, r, steps):
+    def row(name, r, vs_single):
         if r is None:
-            return [name, '-', '-', '-', '-', '-', '-', '-', '-', 'no result']
-        return [name, f'{r["transitions"] / 1e6:.2f}M', f'{r["chunk_episodes"]} x {r["chunks"]}',
+            return [name] + ['-'] * 8 + ['no result']
+        collect_s = r.get('collect_s', r.get('run_s'))
+        note = ('stopped at the budget' if r.get('stopped_at_budget') else
+                f'files written in {r["finish_s"]:.1f} s' if 'finish_s' in r else 'in memory')
+        if r.get('estimate_gib') is not None:
+            note += f'; formula {r["estimate_gib"]:.3g} GiB a device'
+        return [name, f'{r["transitions"]:,}', f'{r["chunk_episodes"]} x {r["chunks"]}',
                 f'{r["compile_s"]:.0f}' if r.get('compile_s') is not None else '-',
-                f'{r.get("collect_s", r.get("run_s", 0)):.1f}' if r.get('collect_s', r.get('run_s')) else '-',
+                f'{collect_s:.1f}' if collect_s is not None else '-',
                 f'{r["rate"]:,.0f}' if r.get('rate') else '-',
-                f'{r["rate"] / base:.2f}x' if base and r.get('rate') and steps == point.episode_steps else '-',
-                r['peak_device_gib'] if r['peak_device_gib'] is not None else '-', r['peak_host_gib'],
-                ('stopped at the budget' if r.get('stopped_at_budget') else
-                 f'finish {r.get("finish_s", 0):.1f} s; formula {r.get("estimate_gib", "-")} GiB') if 'chunks' in r else '']
-    rows.append(row(f'{a.point} single call (baseline)', single, point.episode_steps))
-    rows.append(row(f'{a.point} chunks to disk', chunked, point.episode_steps))
-    rows.append(row(f'{a.ant} chunks to disk', ant_res, ant.episode_steps))
+                f'{r["rate"] / base:.2f}x' if vs_single and base and r.get('rate') else '-',
+                r['peak_device_gib'] if r['peak_device_gib'] is not None else '-', r['peak_host_gib'], note]
+    rows.append(row(f'{a.point} single call (baseline)', single, True))
+    rows.append(row(f'{a.point} chunks to disk', chunked, True))
+    rows.append(row(f'{a.ant} chunks to disk', ant_res, False))
     table(f'Collection at scale on {jax.devices()[0].device_kind} ({time.time() - t_start:.0f} s)',
           ['collection', 'transitions', 'chunk x chunks', 'compile s', 'collect s', 'transitions/s', 'vs single',
            'peak device GiB', 'peak host GiB', 'note'], rows, 'bench_collect_scale.md')
