@@ -3,9 +3,10 @@
 - Training: the seed axis (the leading axis of the train state, keys, metrics and
   evaluation results) is split over the mesh. Each device trains and evaluates its own
   seeds; the compiled chunk has no communication between devices.
-- The dataset is replicated on every device, so goal relabelling is a local gather.
-  Point-maze datasets are at most ~1M transitions x 2-d states (tens of MB), far below a
-  device's memory; splitting them would turn every batch into a cross-device gather.
+- The dataset is replicated on every device, so goal relabelling is a local gather
+  (splitting it would turn every batch into a cross-device gather). OGBench's point-maze
+  datasets are tens of MB; a run whose dataset does not fit a device's memory is refused
+  before it starts (data.check_fits_device).
 - Collection splits its episode batch over the mesh (padded to a multiple of the mesh
   size, the padding dropped); so does the stand-alone evaluator of one policy.
 
