@@ -55,10 +55,10 @@ class CollectConfig:
 
 
 def _merge(stem: str):
-    from mjx_gcrl import collect, data
+    from mjx_gcrl import collect, datafiles
     stem = os.path.join(os.path.dirname(stem), collect.file_stem(os.path.basename(stem)))
     for split in ('', '-val'):
-        out = data.merge_shards(f'{stem}{split}{data.INDEX_SUFFIX}')
+        out = datafiles.merge_shards(f'{stem}{split}{datafiles.INDEX_SUFFIX}')
         print(f'wrote {out}')
 
 
@@ -78,7 +78,7 @@ def _resumed(cfg: CollectConfig):
 
 def main(argv=None):
     cfg = tyro.cli(CollectConfig, args=argv)
-    from mjx_gcrl import collect
+    from mjx_gcrl import collect_run
 
     try:
         if cfg.merge:
@@ -86,7 +86,7 @@ def main(argv=None):
         recipe = None
         if cfg.resume:
             cfg, recipe = _resumed(cfg)
-        collect.write_dataset(cfg.dataset, cfg.out_dir, num_episodes=cfg.num_episodes, seed=cfg.seed, recipe=recipe,
+        collect_run.write_dataset(cfg.dataset, cfg.out_dir, num_episodes=cfg.num_episodes, seed=cfg.seed, recipe=recipe,
                               devices=cfg.devices, chunk_episodes=cfg.chunk_episodes, output=cfg.output,
                               resume=not cfg.fresh, progress=cfg.progress)
     except ValueError as e:

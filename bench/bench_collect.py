@@ -35,7 +35,7 @@ import jax
 import numpy as np
 
 from bench.common import ogbench_locomaze, table, timed
-from mjx_gcrl import collect
+from mjx_gcrl import collect, collect_run
 from mjx_gcrl.env import EnvConfig, make_env
 
 
@@ -96,7 +96,7 @@ def phase_chunked(dataset: str, episodes: int, out_dir: str, chunk: int | None) 
     t0 = time.perf_counter()
     info = dict(episodes=episodes)
     try:
-        card = collect.write_dataset(dataset, out_dir, num_episodes=episodes, chunk_episodes=chunk, output='npz',
+        card = collect_run.write_dataset(dataset, out_dir, num_episodes=episodes, chunk_episodes=chunk, output='npz',
                                      log=log)
         ch = card['chunking']
         info.update(card['timing'], chunk_episodes=ch['chunk_episodes'], chunks=ch['num_chunks'],

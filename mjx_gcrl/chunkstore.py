@@ -5,8 +5,8 @@ A collection in progress is a directory `STEM.partial/` beside where its files w
 - `manifest.json`: what is collected (the recipe, seed, sizes, chunk size, key scheme),
   written once; a resume must ask for the same, or it is refused;
 - `chunk-00000.npz`, `chunk-00001.npz`, ...: each a finished chunk of whole episodes in
-  OGBench's layout, written atomically (`data.save_npz`), then `chunk-00000.sha256`, the
-  checksum of its contents (`data.checksum`).
+  OGBench's layout, written atomically (`datafiles.save_npz`), then `chunk-00000.sha256`, the
+  checksum of its contents (`datafiles.checksum`).
 
 A chunk counts as done only when both files exist, its arrays load and validate with the
 expected number of rows, and its checksum matches: a truncated, corrupt or unfinished
@@ -24,7 +24,7 @@ import os
 import shutil
 from pathlib import Path
 
-from mjx_gcrl import data
+from mjx_gcrl import datafiles
 
 
 class PartialMismatch(ValueError):
@@ -92,8 +92,8 @@ class ChunkStore:
 
     def put(self, c: int, arrays: dict) -> str:
         """Writes chunk c (the .npz, then its checksum); returns the checksum."""
-        digest = data.checksum(arrays)
-        data.save_npz(self.npz(c), arrays)
+        digest = datafiles.checksum(arrays)
+        datafiles.save_npz(self.npz(c), arrays)
         _write_text(self._sha(c), digest + '\n')
         return digest
 
@@ -104,12 +104,12 @@ class ChunkStore:
         if not self._sha(c).is_file():
             return 'no checksum (interrupted while writing)'
         try:
-            arrays = data.load_npz(self.npz(c))
-        except data.DatasetError as e:
+            arrays = datafiles.load_npz(self.npz(c))
+        except datafiles.DatasetError as e:
             return f'unreadable ({e})'
         if len(arrays['terminals']) != rows:
             return f'{len(arrays["terminals"])} rows, not {rows}'
-        if data.checksum(arrays) != self.sha(c):
+        if datafiles.checksum(arrays) != self.sha(c):
             return 'checksum mismatch'
         return None
 
@@ -145,7 +145,7 @@ class ChunkStore:
 
 def finish_npz(store: ChunkStore, rows: tuple[int, int], chunk_rows: int, path: Path) -> str:
     """Rows [start, stop) of the chunks as one .npz at `path`; returns its checksum."""
-    return data.save_npz_concat(path, store.pieces(*rows, chunk_rows))
+    return datafiles.save_npz_concat(path, store.pieces(*rows, chunk_rows))
 
 
 def _link_or_copy(src: Path, dst: Path) -> None:
@@ -173,11 +173,11 @@ def finish_shards(store: ChunkStore, rows: tuple[int, int], chunk_rows: int, epi
             _link_or_copy(src, dst)
             digest = store.sha(int(src.stem.split('-')[1]))
         else:
-            digest = data.save_npz_concat(dst, [(src, a, b)])
+            digest = datafiles.save_npz_concat(dst, [(src, a, b)])
         shards.append(dict(file=os.path.relpath(dst, index_path.parent), episodes=(b - a) // episode_rows,
                            rows=b - a, sha256=digest))
     total = rows[1] - rows[0]
     index = dict(index, split=split, episodes=total // episode_rows, rows=total,
-                 sha256=data.concat_checksum(store.pieces(*rows, chunk_rows)), shards=shards)
-    data.write_index(index_path, index)
+                 sha256=datafiles.concat_checksum(store.pieces(*rows, chunk_rows)), shards=shards)
+    datafiles.write_index(index_path, index)
     return index

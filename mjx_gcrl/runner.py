@@ -15,21 +15,19 @@ the devices and process 0 alone writes the files (checkpoints are written by all
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import dataclasses
 import json
 import os
-import signal
-import threading
 import time
 
 import jax
 import numpy as np
 
-from mjx_gcrl import collect, config, data, sharding
+from mjx_gcrl import collect, collect_run, config, data, datafiles, sharding
 from mjx_gcrl.checkpoint import Checkpoints
 from mjx_gcrl.config import TrainConfig
+from mjx_gcrl.interrupts import sigterm_interrupts, wait_ready
 from mjx_gcrl.trainer import eval_keys, seed_keys, trainer_for
 
 
@@ -37,28 +35,6 @@ class TrainingError(RuntimeError):
     """Training cannot continue (e.g. non-finite losses); the last checkpoint is kept."""
 
 
-def _wait(tree, poll_s: float = 0.01):
-    """Block until every array of `tree` is computed, in short sleeps: a signal (Ctrl-C)
-    is handled within `poll_s`, where a blocking wait would hold it until the device is done."""
-    leaves = [x for x in jax.tree.leaves(tree) if isinstance(x, jax.Array)]
-    while not all(x.is_ready() for x in leaves):
-        time.sleep(poll_s)
-    return tree
-
-
-@contextlib.contextmanager
-def _sigterm_interrupts():
-    """SIGTERM raises KeyboardInterrupt inside the block, as Ctrl-C does (main thread only)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    def handler(signum, frame):
-        raise KeyboardInterrupt(f'signal {signum}')
-    previous = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def _writes() -> bool:
@@ -80,22 +56,22 @@ def atomic_write(path: str, text: str) -> None:
 def ensure_dataset(cfg: TrainConfig, log=print) -> str:
     """The training file (NAME-v0.npz, or the shard index NAME-v0.index.json) in
     cfg.dataset_dir, generated there first if neither exists."""
-    path = collect.dataset_path(cfg.dataset_dir, cfg.env)
+    path = collect_run.dataset_path(cfg.dataset_dir, cfg.env)
     if path is None:
         path = os.path.join(cfg.dataset_dir, collect.file_stem(cfg.env) + '.npz')
         if jax.process_count() > 1:
             raise FileNotFoundError(f'{path} not found; with several hosts generate it first (python collect.py '
                                     f'--dataset {cfg.env} --out-dir {cfg.dataset_dir}) where every host can read it')
         log(f'{path} not found: generating it with MJX (collect.py --dataset {cfg.env})')
-        collect.write_dataset(cfg.env, cfg.dataset_dir, num_episodes=cfg.num_episodes, log=log, devices=cfg.devices)
-        path = collect.dataset_path(cfg.dataset_dir, cfg.env)
+        collect_run.write_dataset(cfg.env, cfg.dataset_dir, num_episodes=cfg.num_episodes, log=log, devices=cfg.devices)
+        path = collect_run.dataset_path(cfg.dataset_dir, cfg.env)
     return str(path)
 
 
 def check_dataset_fits(path: str, log=print) -> dict:
     """Refuses (DatasetError, with the figures) a dataset whose transitions do not fit every
     device's memory (data.max_transitions), before anything is loaded or compiled."""
-    size = data.dataset_size(path)
+    size = datafiles.dataset_size(path)
     device_bytes = sharding.device_memory()
     data.check_fits_device(size['transitions'], size['obs_dim'], size['act_dim'], device_bytes, path)
     per = data.bytes_per_transition(size['obs_dim'], size['act_dim'])
@@ -187,9 +163,9 @@ def train_run(cfg: TrainConfig, log=print) -> dict:
     last_save = time.perf_counter()
     timed_saves = cfg.checkpoint_interval_s > 0 and jax.process_count() == 1
     try:
-        with _sigterm_interrupts():
+        with sigterm_interrupts():
             while step < cfg.train_steps:
-                states, metrics = _wait(tr.run_chunk(states, ds))
+                states, metrics = wait_ready(tr.run_chunk(states, ds))
                 metrics = sharding.to_host(metrics)
                 step += tr.chunk
                 if int(np.sum(metrics['nonfinite'])):
@@ -205,7 +181,7 @@ def train_run(cfg: TrainConfig, log=print) -> dict:
                 for k in metric_names:
                     tb and tb.add_scalar(k, float(np.mean(metrics[k])), step)
                 if step % cfg.eval_interval == 0 or step == cfg.train_steps:
-                    ev = sharding.to_host(_wait(tr.evaluate(states, eval_keys(keys, step))))
+                    ev = sharding.to_host(wait_ready(tr.evaluate(states, eval_keys(keys, step))))
                     summary = summarize(cfg, ev, step, tr.env.num_tasks)
                     _append_rows(os.path.join(run_dir, 'eval.csv'),
                                  ['step', 'seed', 'success'] + [f'task{t + 1}' for t in range(tr.env.num_tasks)],

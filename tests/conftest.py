@@ -22,7 +22,7 @@ def tiny_dataset_dir(tmp_path_factory):
     (shared by pytest-xdist workers through a lock in their common temp root)."""
     import fcntl
 
-    from mjx_gcrl import collect
+    from mjx_gcrl import collect_run
 
     # Under xdist every worker's basetemp sits in this session's own directory; without it
     # the parent is pytest's root shared by all sessions, where an old dataset would be reused.
@@ -33,7 +33,7 @@ def tiny_dataset_dir(tmp_path_factory):
         fcntl.flock(lock, fcntl.LOCK_EX)
         if not (d / 'pointmaze-tiny-navigate-v0.card.json').exists():
             d.mkdir(exist_ok=True)
-            collect.write_dataset('pointmaze-tiny-navigate', str(d), num_episodes=40, log=lambda *_: None)
+            collect_run.write_dataset('pointmaze-tiny-navigate', str(d), num_episodes=40, log=lambda *_: None)
     return str(d)
 
 

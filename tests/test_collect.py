@@ -9,19 +9,19 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_gcrl import collect, data
+from mjx_gcrl import collect, collect_run, datafiles
 from mjx_gcrl.env import EnvConfig, PointMazeEnv, mazes
 
 
 def test_files_cards_and_ogbench_loader(tiny_dataset_dir):
     stem = os.path.join(tiny_dataset_dir, 'pointmaze-tiny-navigate-v0')
-    raw = data.load_npz(stem + '.npz')
-    val = data.load_npz(stem + '-val.npz')
+    raw = datafiles.load_npz(stem + '.npz')
+    val = datafiles.load_npz(stem + '-val.npz')
     assert raw['observations'].shape == (40 * 201, 2) and val['observations'].shape == (4 * 201, 2)
     assert raw['observations'].dtype == np.float32 and raw['terminals'].dtype == bool
     assert raw['terminals'].sum() == 40 and raw['terminals'][200] and not raw['terminals'][199]
     card = json.load(open(stem + '.card.json'))
-    assert card['files']['pointmaze-tiny-navigate-v0.npz']['sha256'] == collect.checksum(raw)
+    assert card['files']['pointmaze-tiny-navigate-v0.npz']['sha256'] == datafiles.checksum(raw)
     assert card['recipe']['kind'] == 'navigate' and card['recipe']['noise'] == 0.5
     assert card['solver'] == dict(iterations=4, ls_iterations=3)  # the point's MJX budget (env.MazeEnv)
     ogbench_utils = pytest.importorskip('ogbench.utils')
@@ -31,7 +31,7 @@ def test_files_cards_and_ogbench_loader(tiny_dataset_dir):
 
 
 def test_dataset_steps_follow_the_step_rule_and_cover_the_maze(tiny_dataset_dir):
-    raw = data.load_npz(os.path.join(tiny_dataset_dir, 'pointmaze-tiny-navigate-v0.npz'))
+    raw = datafiles.load_npz(os.path.join(tiny_dataset_dir, 'pointmaze-tiny-navigate-v0.npz'))
     obs, act = raw['observations'], raw['actions']
     assert np.abs(act).max() <= 1.0
     # step rule away from walls: next obs = obs + 0.2 * action
@@ -171,15 +171,15 @@ def test_val_file_has_its_own_stream_and_is_deterministic(tiny_dataset_dir, tmp_
     stem = os.path.join(tiny_dataset_dir, 'pointmaze-tiny-navigate-v0')
     card = json.load(open(stem + '.card.json'))
     assert (card['seed'], card['keys'], card['val_episodes']) == (0, collect.KEYS, 4)
-    train, val = data.load_npz(stem + '.npz'), data.load_npz(stem + '-val.npz')
+    train, val = datafiles.load_npz(stem + '.npz'), datafiles.load_npz(stem + '-val.npz')
     assert not np.allclose(val['observations'][:201], train['observations'][:201])
 
-    monkeypatch.setattr(collect, 'make_env', lambda cfg: _StepRuleEnv(cfg))
+    monkeypatch.setattr(collect_run, 'make_env', lambda cfg: _StepRuleEnv(cfg))
     recipe = dataclasses.replace(collect.load_recipe('pointmaze-tiny-navigate'), episode_steps=21)
-    cards = [collect.write_dataset('pointmaze-tiny-navigate', str(tmp_path / d), num_episodes=10, recipe=recipe,
+    cards = [collect_run.write_dataset('pointmaze-tiny-navigate', str(tmp_path / d), num_episodes=10, recipe=recipe,
                                    log=lambda *_: None) for d in ('a', 'b')]
     assert cards[0]['files'] == cards[1]['files'] and cards[0]['val_episodes'] == 1
-    files = [{split: data.load_npz(tmp_path / d / f'pointmaze-tiny-navigate-v0{split}.npz') for split in ('', '-val')}
+    files = [{split: datafiles.load_npz(tmp_path / d / f'pointmaze-tiny-navigate-v0{split}.npz') for split in ('', '-val')}
              for d in ('a', 'b')]
     for split in ('', '-val'):
         for k in files[0][split]:
@@ -243,12 +243,12 @@ def test_tiny_antmaze_dataset_round_trips_and_the_expert_moves(tmp_path):
     if not os.path.isfile(expert_policy.ASSET_PATH):
         pytest.skip('no shipped ant expert')
     recipe = dataclasses.replace(collect.load_recipe('antmaze-tiny-navigate'), episode_steps=61)
-    card = collect.write_dataset('antmaze-tiny-navigate', str(tmp_path), num_episodes=8, recipe=recipe,
+    card = collect_run.write_dataset('antmaze-tiny-navigate', str(tmp_path), num_episodes=8, recipe=recipe,
                                  log=lambda *_: None)
     with open(os.path.join(str(tmp_path), 'antmaze-tiny-navigate-v0.card.json')) as f:
         assert json.load(f)['solver'] == card['solver'] == dict(iterations=8, ls_iterations=4)
     stem = os.path.join(str(tmp_path), 'antmaze-tiny-navigate-v0')
-    raw = data.load_npz(stem + '.npz')
+    raw = datafiles.load_npz(stem + '.npz')
     assert raw['observations'].shape == (8 * 61, 29) and raw['actions'].shape == (8 * 61, 8)
     assert raw['qpos'].shape == (8 * 61, 15) and raw['qvel'].shape == (8 * 61, 14)
     np.testing.assert_array_equal(raw['observations'], np.concatenate([raw['qpos'], raw['qvel']], 1))

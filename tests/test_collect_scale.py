@@ -25,7 +25,7 @@ import pytest
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from test_collect import _StepRuleEnv  # noqa: E402
 
-from mjx_gcrl import chunkstore, collect, data, runner, sharding  # noqa: E402
+from mjx_gcrl import chunkstore, collect, collect_run, data, datafiles, runner, sharding  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NAME = 'pointmaze-tiny-navigate'
@@ -36,7 +36,7 @@ QUIET = dict(log=lambda *_: None)
 
 
 def _step_rule_env(monkeypatch):
-    monkeypatch.setattr(collect, 'make_env', lambda cfg: _StepRuleEnv(cfg))
+    monkeypatch.setattr(collect_run, 'make_env', lambda cfg: _StepRuleEnv(cfg))
 
 
 def _card(out_dir):
@@ -46,7 +46,7 @@ def _card(out_dir):
 
 def _sha(card, split=''):
     files = card['files']
-    return (files.get(f'{STEM}{split}.npz') or files[f'{STEM}{split}{data.INDEX_SUFFIX}'])['sha256']
+    return (files.get(f'{STEM}{split}.npz') or files[f'{STEM}{split}{datafiles.INDEX_SUFFIX}'])['sha256']
 
 
 @pytest.fixture(scope='module')
@@ -71,7 +71,7 @@ def reference(tmp_path_factory):
     err = io.StringIO()
     mp.setattr(sys, 'stderr', err)
     try:
-        card = collect.write_dataset(NAME, out, num_episodes=N, chunk_episodes=CHUNK, progress=True, **QUIET)
+        card = collect_run.write_dataset(NAME, out, num_episodes=N, chunk_episodes=CHUNK, progress=True, **QUIET)
     finally:
         mp.undo()
     return dict(dir=out, card=card, traces=traces, progress=err.getvalue())
@@ -83,10 +83,10 @@ def test_chunks_reuse_one_program_and_the_card_records_them(reference):
     ch = card['chunking']
     assert (ch['chunk_episodes'], ch['num_chunks'], ch['collected_chunks'], ch['given']) == (CHUNK, 3, 3, True)
     assert card['keys'] == collect.KEYS and card['output'] == 'npz'
-    train = data.load_npz(os.path.join(reference['dir'], f'{STEM}.npz'))
-    val = data.load_npz(os.path.join(reference['dir'], f'{STEM}-val.npz'))
+    train = datafiles.load_npz(os.path.join(reference['dir'], f'{STEM}.npz'))
+    val = datafiles.load_npz(os.path.join(reference['dir'], f'{STEM}-val.npz'))
     assert train['terminals'].sum() == N and val['terminals'].sum() == 1 and len(train['terminals']) == N * STEPS
-    assert _sha(card) == data.checksum(train) and _sha(card, '-val') == data.checksum(val)
+    assert _sha(card) == datafiles.checksum(train) and _sha(card, '-val') == datafiles.checksum(val)
     assert sorted(os.listdir(reference['dir'])) == sorted([f'{STEM}.npz', f'{STEM}-val.npz', f'{STEM}.card.json'])
     bar = reference['progress']  # tqdm's bar: episodes done of all, the rate, the ETA
     assert '11/11' in bar and 'transitions/s' in bar and '<' in bar, bar[-300:]
@@ -103,8 +103,8 @@ def test_episodes_depend_only_on_seed_split_and_index(reference, monkeypatch):
     env = _StepRuleEnv(collect.EnvConfig(maze='tiny'))
     recipe = collect.load_recipe(NAME)
     train, val = collect.collect(recipe, env, num_episodes=10 * N, val_episodes=N, chunk_episodes=CHUNK)
-    ref_train = data.load_npz(os.path.join(reference['dir'], f'{STEM}.npz'))
-    ref_val = data.load_npz(os.path.join(reference['dir'], f'{STEM}-val.npz'))
+    ref_train = datafiles.load_npz(os.path.join(reference['dir'], f'{STEM}.npz'))
+    ref_val = datafiles.load_npz(os.path.join(reference['dir'], f'{STEM}-val.npz'))
     for k in ref_train:
         np.testing.assert_array_equal(train[k][:N * STEPS], ref_train[k], err_msg=k)
         np.testing.assert_array_equal(val[k][:STEPS], ref_val[k], err_msg=k)
@@ -166,7 +166,7 @@ def _interrupted(out, monkeypatch, after: int):
     monkeypatch.setattr(chunkstore.ChunkStore, 'put', put)
     said = []
     with pytest.raises(KeyboardInterrupt):
-        collect.write_dataset(NAME, str(out), num_episodes=N, chunk_episodes=CHUNK, log=said.append)
+        collect_run.write_dataset(NAME, str(out), num_episodes=N, chunk_episodes=CHUNK, log=said.append)
     monkeypatch.setattr(chunkstore.ChunkStore, 'put', real_put)
     assert any(f'{after + 1} of 3 chunks are on disk' in s and '--resume' in s for s in said), said
     return chunkstore.partial_dir(out, STEM)
@@ -178,12 +178,12 @@ def test_corrupt_truncated_or_unfinished_chunks_are_redone(reference, tmp_path, 
     assert len(list(partial.glob('chunk-*.sha256'))) == 3 and not (tmp_path / f'{STEM}.npz').exists()
     blob = (partial / 'chunk-00000.npz').read_bytes()
     (partial / 'chunk-00000.npz').write_bytes(blob[:len(blob) // 2])   # truncated
-    arrays = data.load_npz(partial / 'chunk-00001.npz')
+    arrays = datafiles.load_npz(partial / 'chunk-00001.npz')
     arrays['actions'][7, 0] += 0.25                                     # other contents: still loads
-    data.save_npz(partial / 'chunk-00001.npz', arrays)
+    datafiles.save_npz(partial / 'chunk-00001.npz', arrays)
     (partial / '.chunk-00002.npz.0123.tmp').write_bytes(b'half')       # a write killed midway
     said = []
-    card = collect.write_dataset(NAME, str(tmp_path), num_episodes=N, log=said.append)  # resumes by default
+    card = collect_run.write_dataset(NAME, str(tmp_path), num_episodes=N, log=said.append)  # resumes by default
     assert any('chunk-00000.npz: unreadable' in s for s in said), said
     assert any('chunk-00001.npz: checksum mismatch' in s for s in said), said
     assert card['chunking']['collected_chunks'] == 2 and card['chunking']['adopted']
@@ -196,44 +196,44 @@ def test_a_partial_of_other_settings_is_refused(tmp_path, monkeypatch):
     for kwargs, field in ((dict(num_episodes=N + 1), 'num_episodes'), (dict(num_episodes=N, seed=3), 'seed'),
                           (dict(num_episodes=N, chunk_episodes=CHUNK + 1), 'chunk_episodes')):
         with pytest.raises(chunkstore.PartialMismatch, match=f'{field}: .* there, .* asked.*--resume.*--fresh'):
-            collect.write_dataset(NAME, str(tmp_path), **kwargs, **QUIET)
+            collect_run.write_dataset(NAME, str(tmp_path), **kwargs, **QUIET)
     recipe = dataclasses.replace(collect.load_recipe(NAME), noise=0.25)
     with pytest.raises(chunkstore.PartialMismatch, match=r'recipe\.noise: 0\.5 there, 0\.25 asked'):
-        collect.write_dataset(NAME, str(tmp_path), num_episodes=N, recipe=recipe, **QUIET)
+        collect_run.write_dataset(NAME, str(tmp_path), num_episodes=N, recipe=recipe, **QUIET)
     assert sorted(p.name for p in partial.glob('chunk-*')) == ['chunk-00000.npz', 'chunk-00000.sha256']
 
 
 def test_shards_load_like_the_merged_file(reference, tmp_path, monkeypatch):
     _step_rule_env(monkeypatch)
-    card = collect.write_dataset(NAME, str(tmp_path), num_episodes=N, chunk_episodes=CHUNK, output='shards', **QUIET)
-    index = tmp_path / f'{STEM}{data.INDEX_SUFFIX}'
+    card = collect_run.write_dataset(NAME, str(tmp_path), num_episodes=N, chunk_episodes=CHUNK, output='shards', **QUIET)
+    index = tmp_path / f'{STEM}{datafiles.INDEX_SUFFIX}'
     shards = card['files'][index.name]['shards']
     # whole chunks 0 and 1 are shards as they are; chunk 2 holds the last 2 training episodes
     assert [s['episodes'] for s in shards] == [4, 4, 2] and sum(s['rows'] for s in shards) == N * STEPS
     assert _sha(card) == _sha(reference['card']) and _sha(card, '-val') == _sha(reference['card'], '-val')
-    assert collect.dataset_path(str(tmp_path), NAME) == index and not (tmp_path / f'{STEM}.npz').exists()
+    assert collect_run.dataset_path(str(tmp_path), NAME) == index and not (tmp_path / f'{STEM}.npz').exists()
     ref = data.load_dataset(os.path.join(reference['dir'], f'{STEM}.npz'))
     got = data.load_dataset(index)
     for k in ('observations', 'next_observations', 'actions', 'terminals', 'traj_end'):
         np.testing.assert_array_equal(getattr(got, k), getattr(ref, k), err_msg=k)
-    assert data.dataset_size(index) == data.dataset_size(os.path.join(reference['dir'], f'{STEM}.npz'))
+    assert datafiles.dataset_size(index) == datafiles.dataset_size(os.path.join(reference['dir'], f'{STEM}.npz'))
 
     _cli().main(['--merge', str(tmp_path / NAME)])  # the one-line merge
     for split in ('', '-val'):
-        merged = data.load_npz(tmp_path / f'{STEM}{split}.npz')
-        assert data.checksum(merged) == _sha(reference['card'], split)
+        merged = datafiles.load_npz(tmp_path / f'{STEM}{split}.npz')
+        assert datafiles.checksum(merged) == _sha(reference['card'], split)
     ogbench_utils = pytest.importorskip('ogbench.utils')
     ds = ogbench_utils.load_dataset(str(tmp_path / f'{STEM}.npz'))
     assert ds['observations'].shape == (N * (STEPS - 1), 2)
 
     shard = tmp_path / shards[1]['file']
-    arrays = data.load_npz(shard)
+    arrays = datafiles.load_npz(shard)
     arrays['actions'][3, 0] += 0.5
-    data.save_npz(shard, arrays)
+    datafiles.save_npz(shard, arrays)
     with pytest.raises(data.DatasetError, match='do not match the checksum'):
         data.load_dataset(index)
     with pytest.raises(data.DatasetError, match='a shard changed'):
-        data.merge_shards(index, tmp_path / 'merged.npz')
+        datafiles.merge_shards(index, tmp_path / 'merged.npz')
 
 
 @pytest.mark.parametrize('change, pattern', [
@@ -255,7 +255,7 @@ def test_shards_load_like_the_merged_file(reference, tmp_path, monkeypatch):
 def test_impossible_cards_are_refused_before_compiling(tmp_path, monkeypatch, change, pattern):
     def no(*a, **k):
         raise AssertionError('built or compiled something before refusing')
-    monkeypatch.setattr(collect, 'make_env', no)
+    monkeypatch.setattr(collect_run, 'make_env', no)
     monkeypatch.setattr(collect.jax, 'jit', no)
     with open(os.path.join(collect.DATASETS_DIR, f'{NAME}.json')) as f:
         card = json.load(f)
@@ -271,12 +271,12 @@ def test_impossible_cards_are_refused_before_compiling(tmp_path, monkeypatch, ch
     if change != 'top' and 'colour' not in change:  # the same values asked through write_dataset / the CLI
         recipe = dataclasses.replace(collect.load_recipe(NAME), **change)
         with pytest.raises(ValueError, match=pattern):
-            collect.write_dataset(NAME, str(tmp_path), recipe=recipe, **QUIET)
+            collect_run.write_dataset(NAME, str(tmp_path), recipe=recipe, **QUIET)
     assert not (tmp_path / f'{STEM}.partial').exists()
 
 
 def test_cli_refuses_a_bad_size_with_the_reason(monkeypatch):
-    monkeypatch.setattr(collect, 'make_env', lambda cfg: pytest.fail('built an env'))
+    monkeypatch.setattr(collect_run, 'make_env', lambda cfg: pytest.fail('built an env'))
     with pytest.raises(SystemExit) as e:
         _cli().main(['--dataset', NAME, '--num-episodes', '0'])
     assert str(e.value.code).startswith('error: num_episodes = 0: must be an integer in [1, ')
@@ -291,27 +291,27 @@ def test_chunk_size_formula():
     state_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(state))
     episode = 2 * 1001 * 32 + 32 * state_bytes
     gib = 2 ** 30
-    p = collect.plan_chunks(env, recipe, 11000, devices=1, device_bytes=4 * gib)
+    p = collect_run.plan_chunks(env, recipe, 11000, devices=1, device_bytes=4 * gib)
     assert (p.row_bytes, p.state_bytes, p.episode_bytes) == (32, state_bytes, episode)
     assert p.max_chunk == 2 * gib // episode
     k = -(-11000 // p.max_chunk)
     assert p.num_chunks == k and p.chunk_episodes == -(-11000 // k) and p.chunk_episodes * k - 11000 < k
-    p4 = collect.plan_chunks(env, recipe, 11000, devices=4, device_bytes=4 * gib)
+    p4 = collect_run.plan_chunks(env, recipe, 11000, devices=4, device_bytes=4 * gib)
     assert p4.max_chunk == 4 * (2 * gib // episode) and p4.chunk_episodes % 4 == 0
-    big = collect.plan_chunks(env, recipe, 10 ** 6, devices=8, device_bytes=80 * gib)
+    big = collect_run.plan_chunks(env, recipe, 10 ** 6, devices=8, device_bytes=80 * gib)
     assert big.max_chunk == 2 ** 31 // (1001 * 32) // 8 * 8  # the 2 GiB cap, not the memory
-    small = collect.plan_chunks(env, recipe, 100, devices=1, device_bytes=4 * gib)
+    small = collect_run.plan_chunks(env, recipe, 100, devices=1, device_bytes=4 * gib)
     assert (small.chunk_episodes, small.num_chunks) == (100, 1)
     # the episode length's limit: a device just too small for one 1001-step episode holds 1000 steps
     tight = 2 * episode - 1
     with pytest.raises(ValueError, match=r'episode_steps = 1001: one episode takes .* at most 1000 steps fit'):
-        collect.plan_chunks(env, recipe, 100, device_bytes=tight)
-    assert collect.plan_chunks(env, dataclasses.replace(recipe, episode_steps=1000), 100, device_bytes=tight).max_chunk == 1
+        collect_run.plan_chunks(env, recipe, 100, device_bytes=tight)
+    assert collect_run.plan_chunks(env, dataclasses.replace(recipe, episode_steps=1000), 100, device_bytes=tight).max_chunk == 1
     with pytest.raises(ValueError, match=rf'chunk_episodes = 20000: 20000 episodes per device .* at most {4 * gib // episode} fit'):
-        collect.plan_chunks(env, recipe, 11000, chunk_episodes=20000, device_bytes=4 * gib)
-    assert collect.plan_chunks(env, recipe, 11000, chunk_episodes=4 * gib // episode, device_bytes=4 * gib).given
+        collect_run.plan_chunks(env, recipe, 11000, chunk_episodes=20000, device_bytes=4 * gib)
+    assert collect_run.plan_chunks(env, recipe, 11000, chunk_episodes=4 * gib // episode, device_bytes=4 * gib).given
     with pytest.raises(ValueError, match='chunk_episodes = 0'):
-        collect.plan_chunks(env, recipe, 11000, chunk_episodes=0, device_bytes=4 * gib)
+        collect_run.plan_chunks(env, recipe, 11000, chunk_episodes=0, device_bytes=4 * gib)
 
 
 def test_a_dataset_that_does_not_fit_the_device_is_refused_before_any_work(reference, monkeypatch):
@@ -321,7 +321,7 @@ def test_a_dataset_that_does_not_fit_the_device_is_refused_before_any_work(refer
     assert data.bytes_per_transition(2, 2) == 4 * (2 + 2 + 2) + 8 == 32
     assert data.bytes_per_transition(29, 8) == 4 * (29 + 29 + 8) + 8 == 272
     path = os.path.join(reference['dir'], f'{STEM}.npz')
-    assert data.dataset_size(path) == dict(rows=N * STEPS, transitions=N * (STEPS - 1), obs_dim=2, act_dim=2)
+    assert datafiles.dataset_size(path) == dict(rows=N * STEPS, transitions=N * (STEPS - 1), obs_dim=2, act_dim=2)
     fits = int(np.ceil(N * (STEPS - 1) * 32 / data.DATASET_DEVICE_FRACTION))
     monkeypatch.setattr(sharding, 'device_memory', lambda device=None: fits)
     runner.check_dataset_fits(path, **QUIET)
@@ -356,7 +356,7 @@ def _script_main(argv):
         __import__('tempfile').gettempdir(), 'mjx_gcrl_jax_cache'))
     jax.config.update('jax_persistent_cache_min_compile_time_secs', 1.0)
     jax.config.update('jax_persistent_cache_min_entry_size_bytes', 0)
-    collect.make_env = lambda cfg: _StepRuleEnv(cfg)
+    collect_run.make_env = lambda cfg: _StepRuleEnv(cfg)
     if argv[0] == 'collect':
         real_put, pause = chunkstore.ChunkStore.put, float(argv[1])
 
@@ -375,7 +375,7 @@ def _script_main(argv):
         split.append([len(leaf.sharding.device_set), leaf.addressable_shards[0].data.shape[0]])
         return real_to_host(tree)
     collect.sharding.to_host = spy
-    collect.write_dataset(NAME, argv[1], num_episodes=N, chunk_episodes=8, devices=3, **QUIET)
+    collect_run.write_dataset(NAME, argv[1], num_episodes=N, chunk_episodes=8, devices=3, **QUIET)
     print(json.dumps(dict(devices=jax.device_count(), split=sorted(map(list, {tuple(s) for s in split})))))
 
 

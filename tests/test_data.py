@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_gcrl import data
+from mjx_gcrl import data, datafiles
 from mjx_gcrl.data import DatasetError, SamplerConfig
 
 BATCH = 100_000
@@ -43,32 +43,32 @@ def test_save_load_round_trip(tmp_path):
     arrays = raw_episodes([5, 2, 7])
     arrays['button_states'] = np.zeros((14, 1), np.int32)  # extra keys pass through
     path = tmp_path / 'a' / 'b' / 'pointmaze-medium-navigate-v0.npz'  # parents get created
-    data.save_npz(path, arrays)
-    assert_arrays_equal(data.load_npz(path), arrays)
+    datafiles.save_npz(path, arrays)
+    assert_arrays_equal(datafiles.load_npz(path), arrays)
     assert os.listdir(path.parent) == [path.name]
 
 
 def test_save_writes_exact_name_and_compressed(tmp_path):
     arrays = raw_episodes([4, 4])
     path = tmp_path / 'no_suffix'
-    data.save_npz(path, arrays, compress=True)
+    datafiles.save_npz(path, arrays, compress=True)
     assert os.listdir(tmp_path) == ['no_suffix']  # np.savez(name) would have added '.npz'
-    assert_arrays_equal(data.load_npz(path), arrays)
+    assert_arrays_equal(datafiles.load_npz(path), arrays)
 
 
 def test_overwrite_leaves_no_temp_files(tmp_path):
     path = tmp_path / 'd.npz'
-    data.save_npz(path, raw_episodes([3, 3], seed=0))
+    datafiles.save_npz(path, raw_episodes([3, 3], seed=0))
     new = raw_episodes([4, 2, 2], seed=1)
-    data.save_npz(path, new)
-    assert_arrays_equal(data.load_npz(path), new)
+    datafiles.save_npz(path, new)
+    assert_arrays_equal(datafiles.load_npz(path), new)
     assert os.listdir(tmp_path) == ['d.npz']
 
 
 def test_failing_write_keeps_old_file(tmp_path, monkeypatch):
     path = tmp_path / 'd.npz'
     old = raw_episodes([3, 5])
-    data.save_npz(path, old)
+    datafiles.save_npz(path, old)
 
     def half_write(f, **arrays):
         f.write(b'PK\x03\x04 half an archive')
@@ -76,8 +76,8 @@ def test_failing_write_keeps_old_file(tmp_path, monkeypatch):
 
     monkeypatch.setattr(np, 'savez', half_write)
     with pytest.raises(RuntimeError, match='disk full'):
-        data.save_npz(path, raw_episodes([6, 6]))
-    assert_arrays_equal(data.load_npz(path), old)
+        datafiles.save_npz(path, raw_episodes([6, 6]))
+    assert_arrays_equal(datafiles.load_npz(path), old)
     assert os.listdir(tmp_path) == ['d.npz']
 
 
@@ -85,15 +85,15 @@ def test_save_validates_by_default(tmp_path):
     bad = raw_episodes([3, 3])
     bad['terminals'][-1] = False
     with pytest.raises(DatasetError, match='last'):
-        data.save_npz(tmp_path / 'd.npz', bad)
+        datafiles.save_npz(tmp_path / 'd.npz', bad)
     assert os.listdir(tmp_path) == []
-    data.save_npz(tmp_path / 'd.npz', bad, check=False)  # still writable on purpose
+    datafiles.save_npz(tmp_path / 'd.npz', bad, check=False)  # still writable on purpose
     assert os.listdir(tmp_path) == ['d.npz']
 
 
 def test_missing_file_names_collect_command(tmp_path):
     with pytest.raises(DatasetError) as e:
-        data.load_npz(tmp_path / 'antmaze-large-navigate-v0-val.npz')
+        datafiles.load_npz(tmp_path / 'antmaze-large-navigate-v0-val.npz')
     msg = str(e.value)
     assert 'does not exist' in msg and 'antmaze-large-navigate-v0-val.npz' in msg
     assert 'python collect.py --dataset antmaze-large-navigate-v0`' in msg
@@ -101,11 +101,11 @@ def test_missing_file_names_collect_command(tmp_path):
 
 def test_truncated_file(tmp_path):
     path = tmp_path / 'd.npz'
-    data.save_npz(path, raw_episodes([50, 50]))
+    datafiles.save_npz(path, raw_episodes([50, 50]))
     blob = path.read_bytes()
     path.write_bytes(blob[: len(blob) // 2])
     with pytest.raises(DatasetError, match='cannot read') as e:
-        data.load_npz(path)
+        datafiles.load_npz(path)
     assert 'collect.py --dataset d`' in str(e.value)
 
 
@@ -113,10 +113,10 @@ def test_not_an_archive(tmp_path):
     path = tmp_path / 'd.npz'
     path.write_bytes(b'this is not a zip file at all')
     with pytest.raises(DatasetError, match='cannot read'):
-        data.load_npz(path)
+        datafiles.load_npz(path)
     np.save(tmp_path / 'x.npy', np.zeros(3))
     with pytest.raises(DatasetError, match='single .npy'):
-        data.load_npz(tmp_path / 'x.npy')
+        datafiles.load_npz(tmp_path / 'x.npy')
 
 
 def _nan_obs(a):
@@ -188,11 +188,11 @@ def test_malformed_file_raises_with_reason(tmp_path, name):
     arrays = raw_episodes([6, 6])
     corrupt(arrays)
     with pytest.raises(DatasetError, match=pattern):
-        data.validate(arrays)
+        datafiles.validate(arrays)
     path = tmp_path / 'pointmaze-x.npz'
-    data.save_npz(path, arrays, check=False)
+    datafiles.save_npz(path, arrays, check=False)
     with pytest.raises(DatasetError, match=pattern) as e:
-        data.load_npz(path)
+        datafiles.load_npz(path)
     assert 'pointmaze-x.npz' in str(e.value) and 'collect.py --dataset pointmaze-x`' in str(e.value)
     with pytest.raises(DatasetError, match=pattern):
         data.dataset_from_arrays(arrays)
@@ -202,7 +202,7 @@ def test_terminals_as_numbers_are_accepted():
     arrays = raw_episodes([4, 3])
     for dtype in (np.float32, np.int8):
         a = dict(arrays, terminals=arrays['terminals'].astype(dtype))
-        data.validate(a)
+        datafiles.validate(a)
         ds = data.dataset_from_arrays(a)
         np.testing.assert_array_equal(ds.terminals, [0, 0, 1, 0, 1])
 
@@ -218,7 +218,7 @@ def test_dataset_matches_ogbench(tmp_path, terminal_dtype):
     arrays = raw_episodes([5, 2, 9, 3, 30], seed=3)
     arrays['terminals'] = arrays['terminals'].astype(terminal_dtype)
     path = tmp_path / 'synthetic.npz'
-    data.save_npz(path, arrays)
+    datafiles.save_npz(path, arrays)
     ref = ogbench.utils.load_dataset(str(path), compact_dataset=False)
     ds = data.load_dataset(path)
     assert isinstance(ds.observations, jax.Array)

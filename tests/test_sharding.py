@@ -81,7 +81,7 @@ def _compiled(fn, *args):
 def _four_devices(dataset_dir: str) -> dict:
     """Runs in the subprocess with 4 host devices."""
 
-    from mjx_gcrl import collect, data, evaluate
+    from mjx_gcrl import collect, data, datafiles, evaluate
     from mjx_gcrl.env import EnvConfig, PointMazeEnv
     from mjx_gcrl.trainer import Trainer, eval_keys, seed_keys
 
@@ -144,7 +144,7 @@ def _four_devices(dataset_dir: str) -> dict:
                                  mesh=sharding.make_mesh(3))
     collect.sharding.to_host = real_to_host
     stem = os.path.join(dataset_dir, 'pointmaze-tiny-navigate-v0')
-    ref_train, ref_val = data.load_npz(stem + '.npz'), data.load_npz(stem + '-val.npz')
+    ref_train, ref_val = datafiles.load_npz(stem + '.npz'), datafiles.load_npz(stem + '-val.npz')
     out['collect_split'] = seen
     out['collect_shapes'] = [list(train['observations'].shape), list(val['observations'].shape)]
     out['collect_diff'] = max(_max_diff([got[k] for k in sorted(ref)], [ref[k] for k in sorted(ref)])

@@ -142,18 +142,18 @@ def test_interrupt_mid_chunk_saves_the_last_completed_chunk(small_cfg, cheap_eva
     cfg = dataclasses.replace(small_cfg, train_steps=40, eval_interval=40, log_interval=10, checkpoint_interval_s=0)
     full = runner.train_run(dataclasses.replace(cfg, run_dir=str(tmp_path / 'full')), log=lambda *_: None)
 
-    real_wait, calls, said = runner._wait, [], []
+    real_wait, calls, said = runner.wait_ready, [], []
     def wait_then_signal(tree, poll_s=0.01):
         calls.append(1)
         if len(calls) == 3:  # the third chunk is in flight
             os.kill(os.getpid(), signal.SIGTERM)
         return real_wait(tree, poll_s)
-    monkeypatch.setattr(runner, '_wait', wait_then_signal)
+    monkeypatch.setattr(runner, 'wait_ready', wait_then_signal)
     cut = str(tmp_path / 'cut')
     before = signal.getsignal(signal.SIGTERM)
     with pytest.raises(KeyboardInterrupt):
         runner.train_run(dataclasses.replace(cfg, run_dir=cut), log=said.append)
-    monkeypatch.setattr(runner, '_wait', real_wait)
+    monkeypatch.setattr(runner, 'wait_ready', real_wait)
     assert len(calls) == 3 and signal.getsignal(signal.SIGTERM) is before  # the handler is put back
     assert checkpoint.Checkpoints(os.path.join(cut, 'checkpoints')).latest_step() == 20
     assert f'--resume {cut}' in said[-1] and 'step 20' in said[-1]
@@ -177,7 +177,7 @@ def test_timed_checkpoints_between_evaluations(small_cfg, cheap_eval, tmp_path):
 
 def test_wait_returns_when_ready():
     x = jax.numpy.arange(3.0) * 2
-    assert runner._wait({'a': x, 'b': 1}) == {'a': x, 'b': 1}
+    assert runner.wait_ready({'a': x, 'b': 1}) == {'a': x, 'b': 1}
 
 
 @pytest.mark.parametrize('over,msg', [
