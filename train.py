@@ -28,7 +28,7 @@ def main(argv=None):
     except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the run directory says how to resume
         sys.exit(130)
     print(f"{res['env']} {res['agent']}: success {100 * res['success_mean']:.1f} +- {100 * res['success_std']:.1f} % "
-          f"over {res['seeds']} seed(s) at step {res['step']} -> {res['config']['run_dir']}/results.json")
+          f"over {res['seeds']} seed(s) at step {res['step']} -> {res['config']['run_dir']}/results.json, summary.json")
 
 
 if __name__ == '__main__':

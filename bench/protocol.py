@@ -1,64 +1,192 @@
-"""The full protocol as one compiled program per agent: collect -> train -> evaluate.
+"""The results ledger's protocol runs: the agents of a comparison on one dataset, one
+ledger summary per agent under $OUT/ledger/ as each finishes, and a table.
 
-  python bench/protocol.py --agents pi-hiql hiql --seeds 8 --train-steps 1000000 --eval-interval 100000
-Writes protocol.md / protocol.json (and per-agent results) to $OUT when set.
+  python bench/protocol.py --env pointmaze-medium-navigate --agents hiql pi-hiql     # protocol 100k, 8 seeds
+  python bench/protocol.py --rows 1 2 3 --seeds-per-job 4 --time-budget-s 540 --done results
+
+Each agent is a train.py run (runner.train_run: the same program, evaluation and summary),
+its run directory under --work-dir (checkpoints stay there, off $OUT). The agents of a pair
+share one dataset, collected once on the device into --dataset-dir if it is missing.
+
+--rows runs the issue's comparisons (ROWS) in order. With --seeds-per-job 4, a row's 8 seeds
+run as two jobs per agent (seeds 0-3, then 4-7; seed k trains as a single-seed run of seed k
+would), and the report merges them into one 8-seed row. --done DIR skips the jobs whose
+summary is already under DIR (results/), so a later call goes on where the last one ended.
+--time-budget-s starts a job only if its estimate (ESTIMATE: measured H100 rates) fits what
+is left; the jobs that do not fit are listed in the table as left for a later call.
 """
 
+from __future__ import annotations
+
 import argparse
-import json
+import dataclasses
 import os
+import shutil
 import time
 
-import jax
-import numpy as np
-
 from bench.common import table
+from mjx_gcrl import collect, ledger
 from mjx_gcrl.config import TrainConfig
-from mjx_gcrl.runner import atomic_write
-from mjx_gcrl.trainer import make_train, seed_keys
+from mjx_gcrl.runner import atomic_write, train_run
+
+# The issue's rows: (dataset, agents of the comparison). Row 7 is row 1 with --dtype bfloat16.
+ROWS = {
+    1: [('pointmaze-medium-navigate', ('hiql', 'pi-hiql'))],
+    2: [('pointmaze-large-stitch', ('gcivl', 'pi-gcivl'))],
+    3: [('pointmaze-giant-navigate', ('gcivl', 'pi-gcivl')), ('pointmaze-giant-navigate', ('hiql', 'pi-hiql'))],
+    4: [('antmaze-giant-navigate', ('hiql', 'pi-hiql'))],
+    5: [('antmaze-large-navigate', ('hiql', 'pi-hiql')), ('antmaze-medium-stitch', ('hiql', 'pi-hiql'))],
+    6: [('pointmaze-teleport-stitch', ('hiql', 'pi-hiql')), ('pointmaze-medium-stitch', ('hiql', 'pi-hiql'))],
+}
+
+# For --time-budget-s, on one NVIDIA H100, float32 (docs/BENCHMARKS.md): seed-updates/s of
+# 4-seed HIQL and Pi-HIQL (antmaze training; the nets are the same size on the point mazes),
+# GCIVL's from HIQL's by the bytes per update (bench_flops.py: 1.06 GB vs 1.72, 1.64 vs 3.42),
+# fewer seeds slower per seed (x (seeds/4)^0.3); seconds of one evaluation of 4 seeds (5 tasks
+# x 50 episodes x 1000 steps; 8.6 s for one point seed, whose steps are too small to fill the
+# GPU), of an agent's compiles (once per process: its later jobs reuse them) and of a collection.
+ESTIMATE = dict(rate={'hiql': 1300, 'pi-hiql': 900, 'gcivl': 2100, 'pi-gcivl': 1800},
+                eval_s={'point': 12, 'ant': 40}, compile_s=60, collect_s={'point': 30, 'ant': 70})
 
 
-def main():
-    p = argparse.ArgumentParser()
-    p.add_argument('--env', default='pointmaze-medium-navigate')
-    p.add_argument('--agents', nargs='+', default=['pi-hiql', 'hiql'])
+@dataclasses.dataclass(frozen=True)
+class Job:
+    dataset: str
+    agent: str
+    seed: int
+    seeds: int
+
+    @property
+    def name(self) -> str:
+        return f'{self.dataset}_{self.agent}_seeds{self.seed}-{self.seed + self.seeds - 1}'
+
+
+def jobs_for(pairs, seeds: int, seeds_per_job: int | None) -> list[Job]:
+    """Jobs in order: per (dataset, agents), per seed group, each agent (a comparison's first
+    seed group is complete before its second starts)."""
+    per = seeds_per_job or seeds
+    if per < 1 or seeds % per:
+        raise SystemExit(f'--seeds-per-job {per} must divide --seeds {seeds}')
+    return [Job(dataset, agent, first, per) for dataset, agents in pairs for first in range(0, seeds, per)
+            for agent in agents]
+
+
+def estimate_s(job: Job, cfg: TrainConfig, collected: bool, compiled: bool) -> float:
+    """Seconds job is expected to take on one H100 (ESTIMATE)."""
+    body = job.dataset.split('maze-')[0]
+    n_evals = -(-cfg.train_steps // cfg.eval_interval)
+    rate = ESTIMATE['rate'][job.agent] * min(1.0, (job.seeds / 4) ** 0.3)
+    return (0 if collected else ESTIMATE['collect_s'][body]) + (0 if compiled else ESTIMATE['compile_s']) \
+        + job.seeds * cfg.train_steps / rate + n_evals * ESTIMATE['eval_s'][body] * max(job.seeds / 4, 0.5)
+
+
+def done_jobs(done_dir: str | None, cfg: TrainConfig) -> list[dict]:
+    """Summaries under done_dir of this protocol, dtype and update count."""
+    if not done_dir or not os.path.isdir(done_dir):
+        return []
+    from mjx_gcrl.report import find_summaries
+    try:
+        files = find_summaries(done_dir, note=lambda *_: None)
+    except ledger.LedgerError:
+        return []
+    found = [ledger.load_summary(f) for f in files]
+    return [s for s in found if s['protocol'] == cfg.protocol and s['dtype'] == cfg.dtype
+            and s['updates'] == cfg.train_steps]
+
+
+def is_done(job: Job, done: list[dict]) -> bool:
+    want = set(range(job.seed, job.seed + job.seeds))
+    return any(s['dataset'] == job.dataset and s['agent'] == job.agent and want <= set(s['seeds']) for s in done)
+
+
+def parse(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('--env', default='pointmaze-medium-navigate', help='dataset of the comparison (without --rows)')
+    p.add_argument('--agents', nargs='+', default=['hiql', 'pi-hiql'])
+    p.add_argument('--rows', nargs='+', type=int, choices=sorted(ROWS), help="the issue's rows, in order (ROWS)")
+    p.add_argument('--protocol', default='100k', choices=sorted(ledger.PROTOCOLS))
     p.add_argument('--seeds', type=int, default=8)
-    p.add_argument('--train-steps', type=int, default=1_000_000)
-    p.add_argument('--eval-interval', type=int, default=100_000)
-    p.add_argument('--log-interval', type=int, default=10_000)
+    p.add_argument('--seeds-per-job', type=int, default=None, help='split each agent\'s seeds into jobs of this many')
+    p.add_argument('--train-steps', type=int, default=100_000)
+    p.add_argument('--eval-interval', type=int, default=25_000)
     p.add_argument('--eval-episodes', type=int, default=50)
-    p.add_argument('--dtype', default='float32')
-    a = p.parse_args()
-    rows, full = [], {}
-    for agent in a.agents:
-        cfg = TrainConfig(env=a.env, agent=agent, seeds=a.seeds, train_steps=a.train_steps,
-                          eval_interval=a.eval_interval, log_interval=a.log_interval,
-                          eval_episodes=a.eval_episodes, dtype=a.dtype, progress=False)
-        tr, train = make_train(cfg)
-        t0 = time.perf_counter()
-        compiled = jax.jit(train).lower(seed_keys(cfg)).compile()
-        comp = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        states, evals, metrics = jax.block_until_ready(compiled(seed_keys(cfg)))
-        wall = time.perf_counter() - t0
-        per_task = np.asarray(evals['per_task'])  # [n_evals, S, T]
-        curve = per_task.mean(-1)  # [n_evals, S]
-        final = curve[-1]
-        full[agent] = dict(curve_mean=curve.mean(1).tolist(), curve_std=curve.std(1).tolist(),
-                           final_per_seed=final.tolist(), final_tasks_mean=per_task[-1].mean(0).tolist(),
-                           wall_s=wall, compile_s=comp, metrics={k: np.asarray(v).tolist() for k, v in metrics.items()})
-        rows.append([agent, a.seeds, a.train_steps, f'{comp:.0f}', f'{wall:.0f}',
-                     f'{a.seeds * a.train_steps / wall:,.0f}', f'{100 * final.mean():.1f} +- {100 * final.std():.1f}',
-                     ' '.join(f'{100 * x:.0f}' for x in per_task[-1].mean(0)),
-                     ' '.join(f'{100 * x:.0f}' for x in curve.mean(1))])
-        print(rows[-1], flush=True)
-        # after every agent: a call cut off at its limit keeps the agents that finished
-        table(f'full protocol on {a.env} in one program per agent ({jax.devices()[0].device_kind}): dataset '
-              f'collection + {a.train_steps} updates + eval every {a.eval_interval} ({a.eval_episodes} episodes x 5 tasks)',
-              ['agent', 'seeds', 'updates', 'compile s', 'run s', 'seed-upd/s', 'final success %', 'per task %',
-               'curve %'], rows, 'protocol.md')
-        if os.environ.get('OUT'):
-            atomic_write(os.path.join(os.environ['OUT'], 'protocol_full.json'), json.dumps(full))
+    p.add_argument('--log-interval', type=int, default=5000, help='updates per compiled chunk')
+    p.add_argument('--dtype', default='float32', choices=['float32', 'bfloat16'])
+    p.add_argument('--time-budget-s', type=float, default=None, help='start a job only if its estimate fits')
+    p.add_argument('--done', default=None, help='skip jobs whose summaries are under this directory (results/)')
+    p.add_argument('--dataset-dir', default='datasets')
+    p.add_argument('--work-dir', default='/tmp/protocol_runs', help='run directories (with their checkpoints)')
+    # sizes for a CPU test (a protocol other than custom refuses them)
+    p.add_argument('--hidden-dims', nargs='+', type=int, default=None)
+    p.add_argument('--batch-size', type=int, default=1024)
+    p.add_argument('--eval-episode-length', type=int, default=None)
+    p.add_argument('--num-episodes', type=int, default=None, help='episodes to collect (default: the card\'s)')
+    return p.parse_args(argv)
+
+
+def main(argv=None, log=print):
+    a = parse(argv)
+    pairs = [pair for r in a.rows for pair in ROWS[r]] if a.rows else [(a.env, tuple(a.agents))]
+    base = TrainConfig(
+        seeds=a.seeds, train_steps=a.train_steps, eval_interval=a.eval_interval, eval_episodes=a.eval_episodes,
+        log_interval=a.log_interval, dtype=a.dtype, protocol=a.protocol, dataset_dir=a.dataset_dir,
+        progress=False, checkpoint_interval_s=0, batch_size=a.batch_size, num_episodes=a.num_episodes,
+        hidden_dims=tuple(a.hidden_dims) if a.hidden_dims else None, eval_episode_length=a.eval_episode_length)
+    jobs = jobs_for(pairs, a.seeds, a.seeds_per_job)
+    for job in jobs:  # every job's settings against the protocol before anything runs
+        ledger.check_protocol(dataclasses.replace(base, env=job.dataset, agent=job.agent, seed=job.seed,
+                                                  seeds=job.seeds))
+    done = done_jobs(a.done, base)
+    out = os.environ.get('OUT')
+    t_start, collected, compiled, rows = time.perf_counter(), set(), set(), []
+
+    def write_table():
+        table(f'protocol {a.protocol}: {a.train_steps:,} updates, evaluation every {a.eval_interval:,} '
+              f'({a.eval_episodes} episodes x 5 tasks), {a.dtype}; one ledger summary per job in $OUT/ledger/',
+              ['dataset', 'agent', 'seeds', 'updates', 'success % (mean +- std over seeds)', 'per task %',
+               'curve % (every evaluation)', 'wall s (compile)', 'seed-upd/s', 'status'], rows, 'protocol.md')
+
+    for job in jobs:
+        cfg = dataclasses.replace(base, env=job.dataset, agent=job.agent, seed=job.seed, seeds=job.seeds,
+                                  run_dir=os.path.join(a.work_dir, f'{a.protocol}_{job.name}'))
+        have_data = job.dataset in collected or os.path.isfile(
+            os.path.join(a.dataset_dir, collect.file_stem(job.dataset) + '.npz'))
+        programs = (job.dataset, job.agent, job.seeds)  # what a Trainer compiles for (runner.trainer_for)
+        seeds_txt = f'{job.seed}-{job.seed + job.seeds - 1}'
+        if is_done(job, done):
+            rows.append([job.dataset, job.agent, seeds_txt, '', '', '', '', '', '', f'done before (in {a.done})'])
+            continue
+        est = estimate_s(job, cfg, have_data, programs in compiled)
+        left = None if a.time_budget_s is None else a.time_budget_s - (time.perf_counter() - t_start)
+        if left is not None and est > left:
+            rows.append([job.dataset, job.agent, seeds_txt, '', '', '', '', '', '',
+                         f'left for a later call (estimate {est:.0f} s, {max(left, 0):.0f} s left)'])
+            log(f'{job.name}: estimate {est:.0f} s > {left:.0f} s left; left for a later call')
+            continue
+        if os.path.isdir(cfg.run_dir):
+            shutil.rmtree(cfg.run_dir)  # a run cut off by an earlier call's limit: start it again
+        log(f'{job.name}: starting (estimate {est:.0f} s on one H100)')
+        train_run(cfg, log=lambda msg, n=job.name: log(f'{n}: {msg}'), source='bench/protocol.py')
+        collected.add(job.dataset)
+        compiled.add(programs)
+        summary = ledger.load_summary(os.path.join(cfg.run_dir, ledger.SUMMARY_FILE))
+        if out:
+            os.makedirs(os.path.join(out, 'ledger'), exist_ok=True)
+            path = os.path.join(out, 'ledger', f'{a.protocol}_{job.name}.json')
+            atomic_write(path, ledger.dumps(summary, path))
+        updates, success = ledger.success_table(summary)
+        final = success[-1].mean(-1)
+        wall = summary['wall_clock_s']
+        rate = job.seeds * a.train_steps / wall['train'] if wall.get('train') else float('nan')
+        rows.append([job.dataset, job.agent, seeds_txt, f'{int(updates[-1]):,}',
+                     f'{100 * final.mean():.1f} +- {100 * final.std():.1f}',
+                     ' '.join(f'{100 * x:.0f}' for x in success[-1].mean(0)),
+                     ' '.join(f'{100 * x:.0f}' for x in success.mean((1, 2))),
+                     f'{wall["total"]:.0f} ({wall["compile"] if wall["compile"] is not None else "-"})',
+                     f'{rate:,.0f}', 'done'])
+        write_table()  # after every job: a call cut off at its limit keeps the jobs that finished
+    write_table()
+    return rows
 
 
 if __name__ == '__main__':

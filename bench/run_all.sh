@@ -2,7 +2,13 @@
 # Every GPU benchmark of bench/, sized to fit one 10-minute device command; tables go to $OUT.
 # On the device machine, with this project and its dependencies installed (no network there: pip install from wheels):
 #   bash bench/run_all.sh            # collect, train, eval, a kernel profile of training: ~7 min on an H100
-#   bash bench/run_all.sh protocol   # the full protocol, as many updates as PROTOCOL_STEPS says (PROTOCOL_AGENTS, _SEEDS, _DTYPE)
+#   bash bench/run_all.sh ledger     # the results ledger's rows 1-3 (bench/protocol.py ROWS), in order, as many 2-seed jobs as
+#                                    # fit (~2 a call on an H100); one summary per job in $OUT/ledger/ as it ends. Jobs whose
+#                                    # summaries are under results/ are skipped: copy each call's summaries there, commit,
+#                                    # call again. LEDGER_ROWS, LEDGER_SEEDS_PER_JOB, LEDGER_BUDGET (s); MJX_GCRL_COMMIT=<hash>
+#                                    # names the commit in the summaries where the tree travels without .git
+#   bash bench/run_all.sh protocol   # protocol 100k on one comparison: PROTOCOL_ENV, PROTOCOL_AGENTS, PROTOCOL_SEEDS,
+#                                    # PROTOCOL_SEEDS_PER_JOB, PROTOCOL_DTYPE (the same jobs and files as ledger)
 #   bash bench/run_all.sh eval       # evaluation split into its parts (seed vmap, policy, physics): ~5 min
 #   bash bench/run_all.sh ant        # ant parity (float32 matmuls), 1M ant collection, expert + oracle success
 #   bash bench/run_all.sh fused      # bar 2: the frozen passes as fused kernels, alone and in the update, then a profile (~8 min)
@@ -63,11 +69,16 @@ if [ "${1:-}" = reference ]; then
   [ "${2:-}" = then-precision ] && exec bash "$0" precision
   exit
 fi
+if [ "${1:-}" = ledger ]; then
+  # estimates (bench/protocol.py ESTIMATE) gate each job, so none is cut off at the call's limit
+  run 590 bench/protocol.py --rows ${LEDGER_ROWS:-1 2 3} --seeds-per-job "${LEDGER_SEEDS_PER_JOB:-2}" \
+      --time-budget-s "${LEDGER_BUDGET:-540}" --done results --dataset-dir /tmp/ds
+  exit
+fi
 if [ "${1:-}" = protocol ]; then
-  # one row per agent, written as each agent ends: PROTOCOL_AGENTS="pi-hiql" gives one a whole call
-  run 580 bench/protocol.py --agents ${PROTOCOL_AGENTS:-pi-hiql hiql} --seeds "${PROTOCOL_SEEDS:-4}" \
-      --train-steps "${PROTOCOL_STEPS:-100000}" --eval-interval "${PROTOCOL_EVAL:-50000}" --log-interval 10000 \
-      --dtype "${PROTOCOL_DTYPE:-float32}"
+  run 590 bench/protocol.py --env "${PROTOCOL_ENV:-pointmaze-medium-navigate}" --agents ${PROTOCOL_AGENTS:-hiql pi-hiql} \
+      --seeds "${PROTOCOL_SEEDS:-8}" --seeds-per-job "${PROTOCOL_SEEDS_PER_JOB:-2}" --dtype "${PROTOCOL_DTYPE:-float32}" \
+      --time-budget-s "${LEDGER_BUDGET:-540}" --done results --dataset-dir /tmp/ds
   exit
 fi
 nvidia-smi --query-gpu=name --format=csv,noheader

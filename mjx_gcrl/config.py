@@ -47,6 +47,9 @@ class TrainConfig:
     """Episodes to generate when the dataset is missing (default: the card's)."""
     run_dir: Optional[str] = None
     """Run directory; default runs/<env>-<agent>-<time>."""
+    protocol: str = 'custom'
+    """Protocol label written into the run's ledger summary (summary.json): 100k, cpu-smoke
+    (their settings are checked before anything compiles; see mjx_gcrl.ledger) or custom."""
     resume: Optional[str] = None
     """Continue the run in this directory from its last checkpoint (flags but devices/distributed/progress ignored)."""
     hidden_dims: Optional[tuple[int, ...]] = None

@@ -2,7 +2,9 @@
 
 Run directory layout: config.json, metrics.csv (one row per chunk and seed), eval.csv (one
 row per evaluation and seed), tb/ (TensorBoard events, seed means), checkpoints/ (orbax),
-results.json (final success per task: mean and std over seeds, with the config).
+results.json (final success per task: mean and std over seeds, with the config) and
+summary.json (the results ledger's summary: every evaluation per seed and task, the device,
+wall-clock, commit and package versions; mjx_gcrl.ledger).
 Checkpoints are written at every evaluation and, between them, after the first chunk that
 ends `checkpoint_interval_s` after the last one. Interrupting a run (Ctrl-C, or SIGTERM
 from a scheduler) takes effect within a fraction of a second, even while the device is
@@ -27,7 +29,7 @@ import time
 import jax
 import numpy as np
 
-from mjx_gcrl import collect, config, data, sharding
+from mjx_gcrl import collect, config, data, ledger, sharding
 from mjx_gcrl.checkpoint import Checkpoints
 from mjx_gcrl.config import TrainConfig
 from mjx_gcrl.trainer import eval_keys, seed_keys, trainer_for
@@ -123,7 +125,40 @@ def summarize(cfg: TrainConfig, ev: dict, step: int, num_tasks: int) -> dict:
         config=json.loads(config.to_json(cfg)))
 
 
-def train_run(cfg: TrainConfig, log=print) -> dict:
+def _evaluations(path: str, cfg: TrainConfig) -> list[tuple[int, np.ndarray]]:
+    """eval.csv -> [(step, success [seeds, tasks])] in step order: the run's logged evaluations,
+    the ones before a resume included."""
+    with open(path) as f:
+        rows = list(csv.reader(f))[1:]
+    by_step: dict = {}
+    for r in rows:
+        by_step.setdefault(int(r[0]), {})[int(r[1])] = [float(x) for x in r[3:]]
+    seeds = range(cfg.seed, cfg.seed + cfg.seeds)
+    return [(step, np.array([per_seed[s] for s in seeds])) for step, per_seed in sorted(by_step.items())]
+
+
+def _compile_s(first: list[float], rest: list[float]):
+    """Seconds the first call of each program took above its steady calls (its compile), or
+    None where a program ran only once in this process."""
+    if any(not r for r in rest):
+        return None
+    return sum(f - float(np.median(r)) for f, r in zip(first, rest))
+
+
+def write_summary(cfg: TrainConfig, run_dir: str, dataset_transitions: int, num_devices: int, wall_clock_s: dict,
+                  source: str) -> dict:
+    """The run's ledger summary, from its eval.csv, into run_dir/summary.json (atomically)."""
+    summary = ledger.make_summary(cfg, _evaluations(os.path.join(run_dir, 'eval.csv'), cfg),
+                                  dataset_transitions=dataset_transitions, num_devices=num_devices,
+                                  wall_clock_s=wall_clock_s, source=source)
+    path = os.path.join(run_dir, ledger.SUMMARY_FILE)
+    atomic_write(path, ledger.dumps(summary, path))
+    return summary
+
+
+def train_run(cfg: TrainConfig, log=print, source: str = 'train.py') -> dict:
+    """Train (or resume) the run of cfg; returns results.json's content. `source` names the
+    program in the run's ledger summary."""
     resuming = cfg.resume is not None
     if resuming:
         run_dir = cfg.resume
@@ -135,11 +170,12 @@ def train_run(cfg: TrainConfig, log=print) -> dict:
             cfg = dataclasses.replace(config.from_json(f.read(), cfg_path), resume=None, progress=cfg.progress,
                                       devices=cfg.devices, distributed=cfg.distributed)
     else:
-        config.check(cfg)
+        ledger.check_protocol(config.check(cfg))
         run_dir = cfg.run_dir or os.path.join('runs', f'{cfg.env}-{cfg.agent}-{time.strftime("%Y%m%d-%H%M%S")}')
         if os.path.isdir(os.path.join(run_dir, 'checkpoints')) and os.listdir(os.path.join(run_dir, 'checkpoints')):
             raise FileExistsError(f'{run_dir} already holds a run; continue it with --resume {run_dir} '
                                   'or choose another --run-dir')
+    ledger.check_protocol(cfg)
     os.makedirs(run_dir, exist_ok=True)
     cfg = dataclasses.replace(cfg, run_dir=run_dir)
 
@@ -164,6 +200,8 @@ def train_run(cfg: TrainConfig, log=print) -> dict:
     tb = _tensorboard(run_dir)
     bar = _progress(cfg, step)
     t0, summary = time.perf_counter(), None
+    chunk_s, eval_s = [], []  # seconds of every chunk and evaluation in this process (the first ones compile)
+    start_step = step
     metric_names = None
     done = (step, states)  # (step, state) up to which every file is written
     last_save = time.perf_counter()
@@ -171,7 +209,9 @@ def train_run(cfg: TrainConfig, log=print) -> dict:
     try:
         with _sigterm_interrupts():
             while step < cfg.train_steps:
+                t1 = time.perf_counter()
                 states, metrics = _wait(tr.run_chunk(states, ds))
+                chunk_s.append(time.perf_counter() - t1)
                 metrics = sharding.to_host(metrics)
                 step += tr.chunk
                 if int(np.sum(metrics['nonfinite'])):
@@ -187,7 +227,9 @@ def train_run(cfg: TrainConfig, log=print) -> dict:
                 for k in metric_names:
                     tb and tb.add_scalar(k, float(np.mean(metrics[k])), step)
                 if step % cfg.eval_interval == 0 or step == cfg.train_steps:
+                    t1 = time.perf_counter()
                     ev = sharding.to_host(_wait(tr.evaluate(states, eval_keys(keys, step))))
+                    eval_s.append(time.perf_counter() - t1)
                     summary = summarize(cfg, ev, step, tr.env.num_tasks)
                     _append_rows(os.path.join(run_dir, 'eval.csv'),
                                  ['step', 'seed', 'success'] + [f'task{t + 1}' for t in range(tr.env.num_tasks)],
@@ -215,6 +257,11 @@ def train_run(cfg: TrainConfig, log=print) -> dict:
         summary = summarize(cfg, sharding.to_host(tr.evaluate(states, eval_keys(keys, step))), step, tr.env.num_tasks)
     summary['wall_clock_s'] = round(time.perf_counter() - t0, 1)
     atomic_write(os.path.join(run_dir, 'results.json'), json.dumps(summary, indent=1))
+    if _writes():
+        compile_s = _compile_s([chunk_s[0], eval_s[0]], [chunk_s[1:], eval_s[1:]]) if chunk_s and eval_s else None
+        wall = dict(total=summary['wall_clock_s'], compile=compile_s, train=sum(chunk_s), eval=sum(eval_s))
+        write_summary(cfg, run_dir, int(ds.observations.shape[0]), tr.mesh.size, wall,
+                      source=source + (f' (resumed at update {start_step})' if start_step else ''))
     return summary
 
 

@@ -44,8 +44,10 @@ def _cached_trainer(cfg: TrainConfig, obs_dim, act_dim):
 def trainer_for(cfg: TrainConfig, obs_dim: int | None = None, act_dim: int | None = None) -> 'Trainer':
     """A Trainer for cfg, shared between calls in one process (so a resumed or re-evaluated
     run reuses the traced and compiled functions). Fields that do not change the compiled
-    programs (run_dir, resume, progress, distributed) are not part of the key."""
-    key = dataclasses.replace(cfg, run_dir=None, resume=None, progress=False, distributed=False)
+    programs (run_dir, resume, progress, distributed, protocol, and the first seed: the seeds'
+    keys are inputs) are not part of the key."""
+    key = dataclasses.replace(cfg, run_dir=None, resume=None, progress=False, distributed=False, protocol='custom',
+                              seed=0)
     return _cached_trainer(key, obs_dim, act_dim)
 
 

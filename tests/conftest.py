@@ -1,6 +1,7 @@
 """Test setup: CPU only, and a per-session compilation cache so identical programs built by
 different tests (a resumed trainer, a second env object) compile once."""
 
+import contextlib
 import os
 import tempfile
 
@@ -35,6 +36,42 @@ def tiny_dataset_dir(tmp_path_factory):
             d.mkdir(exist_ok=True)
             collect.write_dataset('pointmaze-tiny-navigate', str(d), num_episodes=40, log=lambda *_: None)
     return str(d)
+
+
+def _cheap_make_evaluate(env, num_episodes, episode_length=None, mesh=None):
+    """An evaluator without physics: each task scores 0.5 + 0.5 tanh(a . u), a the policy's
+    action at the task's start and goal and u the unit vector from the start to the goal; a
+    continuous function of the trained parameters, so equal numbers mean equal parameters."""
+    import jax.numpy as jnp
+    del num_episodes, episode_length, mesh
+
+    def run(policy, key):
+        init, goal = env.task_init, env.task_goal
+        a = jax.vmap(policy)(init, goal, jax.random.split(key, env.num_tasks))
+        u = (goal - init) / jnp.linalg.norm(goal - init, axis=-1, keepdims=True)
+        per_task = 0.5 + 0.5 * jnp.tanh(jnp.sum(a * u, -1))
+        return dict(success=per_task.mean(), per_task=per_task, steps=jnp.zeros(env.num_tasks))
+    return run
+
+
+@contextlib.contextmanager
+def cheap_evaluation():
+    """Trainers built inside get the evaluator without physics (nothing of MJX compiles).
+    The Trainer cache is emptied before and after, so no other test gets these Trainers."""
+    from mjx_gcrl import evaluate, trainer
+    trainer._cached_trainer.cache_clear()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(evaluate, 'make_evaluate', _cheap_make_evaluate)
+        yield
+    trainer._cached_trainer.cache_clear()
+
+
+@pytest.fixture
+def cheap_eval():
+    """The host-loop tests check chunks, checkpoints, resume and files, not rollouts, so the
+    Trainers they build get an evaluator without physics (cheap_evaluation)."""
+    with cheap_evaluation():
+        yield
 
 
 # The longest tests (minutes each on a 2-core CI box) start first, so that with

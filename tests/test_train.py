@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_gcrl import checkpoint, config, data, evaluate, runner, trainer
+from mjx_gcrl import checkpoint, config, data, evaluate, runner
 from mjx_gcrl.env import mazes
 from mjx_gcrl.config import TrainConfig
 from mjx_gcrl.evaluate_run import _ogbench_eval
@@ -57,31 +57,6 @@ def test_tiny_maze_learns_in_one_program():
 def small_cfg(tiny_dataset_dir):
     return TrainConfig(agent='gcivl', seeds=2, train_steps=40, eval_interval=20, log_interval=20,
                        dataset_dir=tiny_dataset_dir, **{**TINY, 'eval_episodes': 2, 'eval_episode_length': 30})
-
-
-@pytest.fixture
-def cheap_eval(monkeypatch):
-    """The host-loop tests check chunks, checkpoints, resume and files, not rollouts, so the
-    Trainers they build get an evaluator without physics (nothing of MJX compiles): each task
-    scores 0.5 + 0.5 tanh(a . u), a the policy's action at the task's start and goal and u
-    the unit vector from the start to the goal; a continuous function of the trained
-    parameters, so equal numbers mean equal parameters. The Trainer cache is emptied before
-    and after, so no other test gets these Trainers."""
-    def make_evaluate(env, num_episodes, episode_length=None, mesh=None):
-        del num_episodes, episode_length, mesh
-
-        def run(policy, key):
-            init, goal = env.task_init, env.task_goal
-            a = jax.vmap(policy)(init, goal, jax.random.split(key, env.num_tasks))
-            u = (goal - init) / jnp.linalg.norm(goal - init, axis=-1, keepdims=True)
-            per_task = 0.5 + 0.5 * jnp.tanh(jnp.sum(a * u, -1))
-            return dict(success=per_task.mean(), per_task=per_task, steps=jnp.zeros(env.num_tasks))
-        return run
-
-    trainer._cached_trainer.cache_clear()
-    monkeypatch.setattr(evaluate, 'make_evaluate', make_evaluate)
-    yield
-    trainer._cached_trainer.cache_clear()
 
 
 def test_vmapped_seeds_equal_separate_runs(small_cfg, tiny_dataset_dir):

@@ -1,0 +1,295 @@
+"""The results ledger: the summary a finished run writes, the protocol runner, and the report
+(table arithmetic, curves, merging of seeds, refusal of bad input)."""
+
+import copy
+import csv
+import importlib.util
+import json
+import os
+import re
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from bench import protocol
+from conftest import cheap_evaluation
+from mjx_gcrl import ledger, report
+from mjx_gcrl.config import TrainConfig
+from mjx_gcrl.ledger import LedgerError
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# test_train.py's small_cfg, so both files' programs are the same ones (the compilation cache)
+SMALL = ['--seeds', '2', '--train-steps', '40', '--eval-interval', '20', '--log-interval', '20', '--eval-episodes', '2',
+         '--eval-episode-length', '30', '--hidden-dims', '64', '64', '--batch-size', '256']
+
+
+@pytest.fixture(scope='module')
+def runs(tiny_dataset_dir, tmp_path_factory):
+    """bench/protocol.py pairing gcivl and pi-gcivl on the tiny maze, then train.py with
+    gcivl's settings (the same Trainer: nothing compiles again), both with the evaluator
+    without physics (tests/conftest.py), whose numbers differ per seed, task and update."""
+    tmp = tmp_path_factory.mktemp('ledger')
+    out, work = str(tmp / 'out'), str(tmp / 'work')
+    args = ['--env', 'pointmaze-tiny-navigate', '--protocol', 'custom', '--dataset-dir', tiny_dataset_dir,
+            '--work-dir', work] + SMALL
+    with cheap_evaluation(), pytest.MonkeyPatch.context() as mp:
+        mp.setenv('OUT', out)
+        rows = protocol.main(args + ['--agents', 'gcivl', 'pi-gcivl'], log=lambda *_: None)
+        spec = importlib.util.spec_from_file_location('_train_cli', os.path.join(ROOT, 'train.py'))
+        train_cli = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(train_cli)
+        run_dir = str(tmp / 'train_run')
+        train_cli.main(['--env', 'pointmaze-tiny-navigate', '--agent', 'gcivl', '--dataset-dir', tiny_dataset_dir,
+                        '--run-dir', run_dir, '--no-progress', '--seeds', '2', '--train-steps', '40',
+                        '--eval-interval', '20', '--log-interval', '20', '--eval-episodes', '2',
+                        '--eval-episode-length', '30', '--hidden-dims', '64', '64', '--batch-size', '256'])
+    return dict(out=out, work=work, rows=rows, run_dir=run_dir, args=args, tmp=tmp)
+
+
+def _eval_csv(run_dir):
+    """{step: success [seeds, tasks]} as the run logged it."""
+    with open(os.path.join(run_dir, 'eval.csv')) as f:
+        rows = list(csv.DictReader(f))
+    steps = sorted({int(r['step']) for r in rows})
+    return {s: np.array([[float(r[f'task{t}']) for t in range(1, 6)]
+                         for r in sorted((r for r in rows if int(r['step']) == s), key=lambda r: int(r['seed']))])
+            for s in steps}
+
+
+def test_train_py_writes_a_summary_of_its_logged_evaluations(runs):
+    run_dir = runs['run_dir']
+    s = ledger.load_summary(os.path.join(run_dir, 'summary.json'))
+    logged = _eval_csv(run_dir)
+    assert [e['updates'] for e in s['evaluations']] == sorted(logged) == [20, 40] and s['updates'] == 40
+    for e in s['evaluations']:
+        np.testing.assert_allclose(e['success'], logged[e['updates']], atol=1e-6)
+    # ... and the run's in-memory evaluation (results.json), per seed and per task
+    res = json.load(open(os.path.join(run_dir, 'results.json')))
+    final = np.array(s['evaluations'][-1]['success'])
+    np.testing.assert_allclose(final.mean(1), res['per_seed'], atol=1e-4)
+    np.testing.assert_allclose(final.mean(0), [res['tasks'][f'task{t}']['mean'] for t in range(1, 6)], atol=1e-4)
+    # not vacuous: seeds, tasks and evaluations all differ
+    assert len({tuple(r) for r in final}) == 2 and len(set(final[0])) > 1
+    assert not np.allclose(s['evaluations'][0]['success'], final)
+    assert s['seeds'] == [0, 1] and s['dataset'] == 'pointmaze-tiny-navigate' and s['agent'] == 'gcivl'
+    assert s['protocol'] == 'custom' and s['dtype'] == 'float32' and s['eval_episodes'] == 2
+    assert s['source'] == 'train.py' and s['dataset_transitions'] == 40 * 200  # the fixture's file
+    ch = s['config_changes']
+    assert ch['train'] == dict(train_steps=40, eval_interval=20, eval_episodes=2, eval_episode_length=30,
+                               log_interval=20, batch_size=256, hidden_dims=[64, 64])
+    assert ch['agent']['value_hidden_dims'] == [64, 64] and 'discount' not in ch['agent']
+    assert ch['sampler'] == {}
+    assert s['device'] == dict(kind=jax.devices()[0].device_kind, platform='cpu', count=1)
+    assert s['packages']['jax'] == jax.__version__ and set(s['packages']) >= {'mujoco', 'mujoco-mjx', 'flax', 'optax'}
+    assert s['commit'] is None or re.fullmatch('[0-9a-f]{40}', s['commit'])
+    w = s['wall_clock_s']
+    assert w['total'] >= w['train'] > 0 and w['eval'] > 0 and set(w) == {'total', 'compile', 'train', 'eval'}
+
+
+def test_protocol_runner_pairs_the_agents_and_goes_on_where_it_ended(runs, tiny_dataset_dir):
+    out = runs['out']
+    files = sorted(os.listdir(os.path.join(out, 'ledger')))
+    assert files == ['custom_pointmaze-tiny-navigate_gcivl_seeds0-1.json',
+                     'custom_pointmaze-tiny-navigate_pi-gcivl_seeds0-1.json']
+    got = {f: ledger.load_summary(os.path.join(out, 'ledger', f)) for f in files}
+    g, p = got[files[0]], got[files[1]]
+    assert (g['agent'], p['agent']) == ('gcivl', 'pi-gcivl') and g['source'] == 'bench/protocol.py'
+    assert p['config_changes'] == g['config_changes']  # pi-gcivl's registry config has the Eikonal term
+    assert not np.allclose(g['evaluations'][-1]['success'], p['evaluations'][-1]['success'])
+    # the summary in $OUT is the run directory's
+    assert g == ledger.load_summary(os.path.join(runs['work'], 'custom_pointmaze-tiny-navigate_gcivl_seeds0-1',
+                                                 'summary.json'))
+    table = open(os.path.join(out, 'protocol.md')).read()
+    final = np.array(g['evaluations'][-1]['success']).mean(1)
+    assert f'{100 * final.mean():.1f} +- {100 * final.std():.1f}' in table
+    assert [r[1] for r in runs['rows']] == ['gcivl', 'pi-gcivl'] and all(r[-1] == 'done' for r in runs['rows'])
+    # again with those summaries as done: nothing trains; with a budget no job fits: nothing trains
+    again = protocol.main(runs['args'] + ['--agents', 'gcivl', 'pi-gcivl', '--done', os.path.join(out, 'ledger')],
+                          log=lambda *_: None)
+    assert [r[-1] for r in again] == [f'done before (in {os.path.join(out, "ledger")})'] * 2
+    later = protocol.main(runs['args'] + ['--agents', 'pi-gcivl', '--seeds-per-job', '1', '--time-budget-s', '1'],
+                          log=lambda *_: None)
+    assert [r[2] for r in later] == ['0-0', '1-1'] and all(r[-1].startswith('left for a later call') for r in later)
+
+
+def test_jobs_order_and_estimates():
+    jobs = protocol.jobs_for([('pointmaze-medium-navigate', ('hiql', 'pi-hiql'))], 8, 4)
+    assert [(j.agent, j.seed, j.seeds) for j in jobs] == [('hiql', 0, 4), ('pi-hiql', 0, 4), ('hiql', 4, 4),
+                                                          ('pi-hiql', 4, 4)]
+    cfg = TrainConfig(train_steps=100_000, eval_interval=25_000)  # 4 evaluations
+    est = protocol.estimate_s(jobs[1], cfg, collected=False, compiled=False)
+    e = protocol.ESTIMATE
+    assert est == pytest.approx(e['collect_s']['point'] + e['compile_s'] + 4e5 / e['rate']['pi-hiql']
+                                + 4 * e['eval_s']['point'])
+    assert protocol.estimate_s(jobs[1], cfg, True, True) == pytest.approx(est - e['collect_s']['point']
+                                                                         - e['compile_s'])
+    with pytest.raises(SystemExit, match='must divide'):
+        protocol.jobs_for([('pointmaze-medium-navigate', ('hiql',))], 8, 3)
+    rows = [pair for r in (1, 2, 3) for pair in protocol.ROWS[r]]
+    assert rows[0] == ('pointmaze-medium-navigate', ('hiql', 'pi-hiql')) and len(rows) == 4
+
+
+def test_report_of_a_run_directory(runs, tmp_path):
+    md, png = report.report([runs['run_dir']], str(tmp_path / 'rep'))
+    final = _eval_csv(runs['run_dir'])[40]  # [seeds, tasks], computed here from the run's log
+    per_seed = final.mean(1)
+    text = open(md).read()
+    line = next(ln for ln in text.splitlines() if ln.startswith('| gcivl |'))
+    cells = [c.strip() for c in line.strip('|').split('|')]
+    assert cells[:5] == ['gcivl', 'custom', 'float32', '2 (0-1)', '40']
+    assert cells[5] == f'{100 * per_seed.mean():.1f} +- {100 * per_seed.std():.1f}'
+    assert cells[6] == ' '.join(f'{100 * x:.0f}' for x in final.mean(0))
+    assert cells[7] == '-'  # nothing published on the tiny maze
+    with open(png, 'rb') as f:
+        assert f.read(8) == b'\x89PNG\r\n\x1a\n'
+    from PIL import Image
+    with Image.open(png) as im:
+        im.verify()
+        assert im.size[0] > 100 and im.size[1] > 100
+
+
+def _summary(dataset, agent, seeds, finals, updates=(1000, 2000), protocol_='cpu-smoke'):
+    """A hand-written valid summary: success [seeds, tasks] `finals` at the last evaluation,
+    half of it at the one before."""
+    finals = np.asarray(finals, float)
+    evs = [dict(updates=u, success=(finals * (i + 1) / len(updates)).tolist()) for i, u in enumerate(updates)]
+    return dict(ledger_version=1, protocol=protocol_, dataset=dataset, dataset_transitions=1000, agent=agent,
+                seeds=list(seeds),
+                updates=updates[-1], eval_episodes=20, dtype='float32', config_changes=dict(train={}, agent={}),
+                evaluations=evs, device=dict(kind='cpu', platform='cpu', count=1),
+                wall_clock_s=dict(total=1.0, compile=None), commit=None, dirty=None, packages={}, source='by hand')
+
+
+def _write(path, d):
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path, 'w') as f:
+        json.dump(d, f)
+    return path
+
+
+def test_report_arithmetic_agents_share_a_panel_and_split_seeds_merge(tmp_path):
+    rng = np.random.default_rng(0)
+    hiql = rng.uniform(size=(4, 5)).round(2)
+    pi = rng.uniform(size=(3, 5)).round(2)
+    ds = 'pointmaze-medium-navigate'
+    d = tmp_path / 'results'
+    _write(str(d / 'a' / 'h01.json'), _summary(ds, 'hiql', [0, 1], hiql[:2]))
+    _write(str(d / 'b' / 'h23.json'), _summary(ds, 'hiql', [2, 3], hiql[2:]))
+    _write(str(d / 'pi.json'), _summary(ds, 'pi-hiql', [0, 1, 2], pi))
+    _write(str(d / 'tiny.json'), _summary('pointmaze-tiny-navigate', 'hiql', [0], hiql[:1]))
+    _write(str(d / 'table.json'), dict(title='a bench table, not a summary'))  # skipped in a directory
+    rows = report.merge(report.load([str(d)]))
+    text = report.table_md(rows)
+    assert text.count(f'## {ds}') == 1 and text.count('## pointmaze-tiny-navigate') == 1
+    section = text.split(f'## {ds}')[1].split('## ')[0]
+    lines = {c[0]: c for c in ([x.strip() for x in ln.strip('|').split('|')] for ln in section.splitlines()
+                               if ln.startswith('| ') and not ln.startswith('| agent'))}
+    assert set(lines) == {'hiql', 'pi-hiql'}
+    for agent, table, n in (('hiql', hiql, '4 (0-3)'), ('pi-hiql', pi, '3 (0-2)')):
+        per_seed = table.mean(1)
+        assert lines[agent][3] == n and lines[agent][4] == '2,000'
+        assert lines[agent][5] == f'{100 * per_seed.mean():.1f} +- {100 * per_seed.std():.1f}'
+        assert lines[agent][6] == ' '.join(f'{100 * x:.0f}' for x in table.mean(0))
+    assert lines['hiql'][7] == '79 at 1M (OGBench paper)' and lines['pi-hiql'][7] == '93 at 1M (Pi-HIQL paper)'
+    # the curves: one panel per dataset, both agents in medium's, at the means computed here
+    pytest.importorskip('matplotlib')
+    fig, panels = report.curves_figure(rows)
+    assert list(panels) == [ds, 'pointmaze-tiny-navigate']
+    got = {ln.get_label().split(' ')[0]: ln for ln in panels[ds].get_lines()}
+    assert set(got) == {'hiql', 'pi-hiql'}
+    np.testing.assert_allclose(got['hiql'].get_xdata(), [1000, 2000])
+    np.testing.assert_allclose(got['hiql'].get_ydata(), [50 * hiql.mean(), 100 * hiql.mean()])
+    np.testing.assert_allclose(got['pi-hiql'].get_ydata()[-1], 100 * pi.mean())
+    assert len(panels['pointmaze-tiny-navigate'].get_lines()) == 1
+    import matplotlib.pyplot as plt
+    plt.close(fig)
+    # the same seed in two files is refused, naming both
+    _write(str(d / 'again.json'), _summary(ds, 'hiql', [3], hiql[3:]))
+    with pytest.raises(LedgerError, match=r'seed 3 .*h23\.json.*again\.json|seed 3 .*again\.json.*h23\.json'):
+        report.merge(report.load([str(d)]))
+
+
+def _broken(key, value):
+    s = _summary('pointmaze-medium-navigate', 'hiql', [0, 1], np.full((2, 5), 0.5))
+    s = copy.deepcopy(s)
+    if value is KeyError:
+        del s[key]
+    elif key == 'success':
+        s['evaluations'][-1]['success'] = value
+    else:
+        s[key] = value
+    return s
+
+
+@pytest.mark.parametrize('key,value,msg', [
+    ('agent', KeyError, "missing field 'agent'"),
+    ('ledger_version', 2, 'ledger_version 2'),
+    ('seeds', [0, 0], 'distinct'),
+    ('success', [[0.5] * 5], r'shape \[1, 5\], expected \[2 seeds'),
+    ('success', [[0.5] * 5, [1.5] * 5], r'\[0, 1\]'),
+    ('updates', 1000, "not the last evaluation"),
+    ('evaluations', [], 'no evaluations'),
+])
+def test_malformed_summaries_are_refused_by_name(tmp_path, key, value, msg):
+    path = _write(str(tmp_path / 'bad.json'), _broken(key, value))
+    with pytest.raises(LedgerError, match=re.escape(path) + '.*' + msg):
+        report.load([path])
+    # inside a directory too: a file that claims to be a summary must be one
+    with pytest.raises(LedgerError, match=re.escape(path)):
+        report.load([str(tmp_path)])
+
+
+def test_paths_that_are_no_run_nor_summary_are_refused_by_name(tmp_path, capsys):
+    (tmp_path / 'empty').mkdir()
+    (tmp_path / 'notes').mkdir()
+    (tmp_path / 'notes' / 'x.json').write_text('{"title": "not a summary"}')
+    (tmp_path / 'unfinished').mkdir()
+    (tmp_path / 'unfinished' / 'config.json').write_text('{}')
+    (tmp_path / 'trunc.json').write_text('{"ledger_version": 1, "dat')
+    (tmp_path / 'table.json').write_text('{"title": "a table"}')
+    for name, msg in (('empty', 'no ledger summary below it'), ('notes', 'no ledger summary below it'),
+                      ('unfinished', 'has not finished'), ('missing', 'no such file'),
+                      ('trunc.json', 'not JSON'), ('table.json', 'no ledger_version')):
+        path = str(tmp_path / name)
+        with pytest.raises(LedgerError, match=re.escape(path) + '.*' + msg):
+            report.load([path])
+    with pytest.raises(SystemExit, match=re.escape(str(tmp_path / 'empty'))):
+        report.main([str(tmp_path / 'empty'), '--out', str(tmp_path / 'rep')])
+    assert not (tmp_path / 'rep').exists()
+
+
+def test_curves_need_matplotlib_and_say_so(tmp_path, monkeypatch):
+    path = _write(str(tmp_path / 's.json'), _summary('pointmaze-medium-navigate', 'hiql', [0], np.full((1, 5), 0.5)))
+    monkeypatch.setitem(sys.modules, 'matplotlib', None)  # import matplotlib raises ImportError
+    with pytest.raises(LedgerError, match=re.escape('pip install -e ".[plots]"')):
+        report.report([path], str(tmp_path / 'rep'))
+    assert (tmp_path / 'rep' / 'results.md').is_file()  # the table is written first
+
+
+def test_protocols_are_checked_before_anything_runs(monkeypatch):
+    ok = TrainConfig(protocol='100k', train_steps=100_000, eval_interval=25_000, seeds=4, seed=4)
+    assert ledger.check_protocol(ok) is ok
+    with pytest.raises(ValueError, match=r"protocol '100k'.*train_steps=1000 \(the protocol has 100000\)"):
+        ledger.check_protocol(TrainConfig(protocol='100k', train_steps=1000, eval_interval=25_000))
+    with pytest.raises(ValueError, match=r'hidden_dims=\(64,\).*seeds 6\.\.9'):
+        ledger.check_protocol(TrainConfig(protocol='100k', train_steps=100_000, eval_interval=25_000,
+                                          hidden_dims=(64,), seed=6, seeds=4))
+    with pytest.raises(ValueError, match='unknown protocol .nope.; known: 100k, cpu-smoke, custom'):
+        ledger.check_protocol(TrainConfig(protocol='nope'))
+    from mjx_gcrl import runner
+    with pytest.raises(ValueError, match="protocol 'cpu-smoke'"):  # refused before any dataset or compile
+        runner.train_run(TrainConfig(env='pointmaze-tiny-navigate', protocol='cpu-smoke', dataset_dir='/nonexistent'))
+
+
+def test_commit_when_git_is_missing_or_named(monkeypatch):
+    import subprocess
+
+    def no_git(*a, **k):
+        raise FileNotFoundError('git')
+    monkeypatch.delenv('MJX_GCRL_COMMIT', raising=False)
+    monkeypatch.setattr(subprocess, 'run', no_git)
+    assert ledger.git_commit() == (None, None)
+    monkeypatch.setenv('MJX_GCRL_COMMIT', 'abc123')
+    assert ledger.git_commit() == ('abc123', None)
