@@ -2,7 +2,7 @@
 ledger summary per agent under $OUT/ledger/ as each finishes, and a table.
 
   python bench/protocol.py --env pointmaze-medium-navigate --agents hiql pi-hiql     # protocol 100k, 8 seeds
-  python bench/protocol.py --rows 1 2 3 --seeds-per-job 4 --time-budget-s 540 --done results
+  python bench/protocol.py --rows 1 2 3 --seeds-per-job auto --time-budget-s 540 --done results
 
 Each agent is a train.py run (runner.train_run: the same program, evaluation and summary),
 its run directory under --work-dir (checkpoints stay there, off $OUT). The agents of a pair
@@ -10,7 +10,9 @@ share one dataset, collected once on the device into --dataset-dir if it is miss
 
 --rows runs the issue's comparisons (ROWS) in order. With --seeds-per-job 4, a row's 8 seeds
 run as two jobs per agent (seeds 0-3, then 4-7; seed k trains as a single-seed run of seed k
-would), and the report merges them into one 8-seed row. --done DIR skips the jobs whose
+would), and the report merges them into one 8-seed row; `auto` gives each agent the most
+seeds whose job fits the budget alone. An agent's later jobs of the same size in one call
+reuse its compiled programs. --done DIR skips the jobs whose
 summary is already under DIR (results/), so a later call goes on where the last one ended.
 --time-budget-s starts a job only if its estimate (ESTIMATE: measured H100 rates) fits what
 is left; the jobs that do not fit are listed in the table as left for a later call.
@@ -61,14 +63,29 @@ class Job:
         return f'{self.dataset}_{self.agent}_seeds{self.seed}-{self.seed + self.seeds - 1}'
 
 
-def jobs_for(pairs, seeds: int, seeds_per_job: int | None) -> list[Job]:
-    """Jobs in order: per (dataset, agents), per seed group, each agent (a comparison's first
-    seed group is complete before its second starts)."""
-    per = seeds_per_job or seeds
-    if per < 1 or seeds % per:
-        raise SystemExit(f'--seeds-per-job {per} must divide --seeds {seeds}')
-    return [Job(dataset, agent, first, per) for dataset, agents in pairs for first in range(0, seeds, per)
-            for agent in agents]
+def jobs_for(pairs, seeds: int, seeds_per_job=None) -> list[Job]:
+    """Jobs in order: per (dataset, agents), by first seed, then agent (a comparison's first
+    seeds are both trained before its later ones). seeds_per_job: a number dividing seeds,
+    None (all seeds in one job), or a function (dataset, agent) -> such a number."""
+    jobs = []
+    for dataset, agents in pairs:
+        group = []
+        for i, agent in enumerate(agents):
+            per = (seeds_per_job(dataset, agent) if callable(seeds_per_job) else seeds_per_job) or seeds
+            if per < 1 or seeds % per:
+                raise SystemExit(f'--seeds-per-job {per} must divide --seeds {seeds}')
+            group += [(first, i, Job(dataset, agent, first, per)) for first in range(0, seeds, per)]
+        jobs += [job for _, _, job in sorted(group, key=lambda g: g[:2])]
+    return jobs
+
+
+def fitting_seeds(dataset: str, agent: str, cfg: TrainConfig, seeds: int, budget_s: float) -> int:
+    """The most seeds, a divisor of seeds, whose job fits budget_s alone in a call (its
+    collection and compiles included), by its estimate; 1 where none does."""
+    for n in sorted((d for d in range(1, seeds + 1) if seeds % d == 0), reverse=True):
+        if estimate_s(Job(dataset, agent, 0, n), cfg, collected=False, compiled=False) <= budget_s:
+            return n
+    return 1
 
 
 def estimate_s(job: Job, cfg: TrainConfig, collected: bool, compiled: bool) -> float:
@@ -106,7 +123,9 @@ def parse(argv=None):
     p.add_argument('--rows', nargs='+', type=int, choices=sorted(ROWS), help="the issue's rows, in order (ROWS)")
     p.add_argument('--protocol', default='100k', choices=sorted(ledger.PROTOCOLS))
     p.add_argument('--seeds', type=int, default=8)
-    p.add_argument('--seeds-per-job', type=int, default=None, help='split each agent\'s seeds into jobs of this many')
+    p.add_argument('--seeds-per-job', default=None,
+                   help="split each agent's seeds into jobs of this many; auto: per agent, the most that fit "
+                        '--time-budget-s alone (by the estimate)')
     p.add_argument('--train-steps', type=int, default=100_000)
     p.add_argument('--eval-interval', type=int, default=25_000)
     p.add_argument('--eval-episodes', type=int, default=50)
@@ -132,7 +151,13 @@ def main(argv=None, log=print):
         log_interval=a.log_interval, dtype=a.dtype, protocol=a.protocol, dataset_dir=a.dataset_dir,
         progress=False, checkpoint_interval_s=0, batch_size=a.batch_size, num_episodes=a.num_episodes,
         hidden_dims=tuple(a.hidden_dims) if a.hidden_dims else None, eval_episode_length=a.eval_episode_length)
-    jobs = jobs_for(pairs, a.seeds, a.seeds_per_job)
+    if a.seeds_per_job == 'auto':
+        if a.time_budget_s is None:
+            raise SystemExit('--seeds-per-job auto sizes jobs to --time-budget-s: give one')
+        per = lambda dataset, agent: fitting_seeds(dataset, agent, base, a.seeds, a.time_budget_s)  # noqa: E731
+    else:
+        per = int(a.seeds_per_job) if a.seeds_per_job else None
+    jobs = jobs_for(pairs, a.seeds, per)
     for job in jobs:  # every job's settings against the protocol before anything runs
         ledger.check_protocol(dataclasses.replace(base, env=job.dataset, agent=job.agent, seed=job.seed,
                                                   seeds=job.seeds))
@@ -165,7 +190,7 @@ def main(argv=None, log=print):
             continue
         if os.path.isdir(cfg.run_dir):
             shutil.rmtree(cfg.run_dir)  # a run cut off by an earlier call's limit: start it again
-        log(f'{job.name}: starting (estimate {est:.0f} s on one H100)')
+        log(f'{job.name}: starting' + ('' if left is None else f' (estimate {est:.0f} s on one H100, {left:.0f} s left)'))
         train_run(cfg, log=lambda msg, n=job.name: log(f'{n}: {msg}'), source='bench/protocol.py')
         collected.add(job.dataset)
         compiled.add(programs)

@@ -2,8 +2,8 @@
 # Every GPU benchmark of bench/, sized to fit one 10-minute device command; tables go to $OUT.
 # On the device machine, with this project and its dependencies installed (no network there: pip install from wheels):
 #   bash bench/run_all.sh            # collect, train, eval, a kernel profile of training: ~7 min on an H100
-#   bash bench/run_all.sh ledger     # the results ledger's rows 1-3 (bench/protocol.py ROWS), in order, as many 2-seed jobs as
-#                                    # fit (~2 a call on an H100); one summary per job in $OUT/ledger/ as it ends. Jobs whose
+#   bash bench/run_all.sh ledger     # the results ledger's rows 1-3 (bench/protocol.py ROWS) in order, as many jobs (2-4 seeds
+#                                    # of one agent) as fit; one summary per job in $OUT/ledger/ as it ends. Jobs whose
 #                                    # summaries are under results/ are skipped: copy each call's summaries there, commit,
 #                                    # call again. LEDGER_ROWS, LEDGER_SEEDS_PER_JOB, LEDGER_BUDGET (s); MJX_GCRL_COMMIT=<hash>
 #                                    # names the commit in the summaries where the tree travels without .git
@@ -71,13 +71,13 @@ if [ "${1:-}" = reference ]; then
 fi
 if [ "${1:-}" = ledger ]; then
   # estimates (bench/protocol.py ESTIMATE) gate each job, so none is cut off at the call's limit
-  run 590 bench/protocol.py --rows ${LEDGER_ROWS:-1 2 3} --seeds-per-job "${LEDGER_SEEDS_PER_JOB:-2}" \
+  run 590 bench/protocol.py --rows ${LEDGER_ROWS:-1 2 3} --seeds-per-job "${LEDGER_SEEDS_PER_JOB:-auto}" \
       --time-budget-s "${LEDGER_BUDGET:-540}" --done results --dataset-dir /tmp/ds
   exit
 fi
 if [ "${1:-}" = protocol ]; then
   run 590 bench/protocol.py --env "${PROTOCOL_ENV:-pointmaze-medium-navigate}" --agents ${PROTOCOL_AGENTS:-hiql pi-hiql} \
-      --seeds "${PROTOCOL_SEEDS:-8}" --seeds-per-job "${PROTOCOL_SEEDS_PER_JOB:-2}" --dtype "${PROTOCOL_DTYPE:-float32}" \
+      --seeds "${PROTOCOL_SEEDS:-8}" --seeds-per-job "${PROTOCOL_SEEDS_PER_JOB:-auto}" --dtype "${PROTOCOL_DTYPE:-float32}" \
       --time-budget-s "${LEDGER_BUDGET:-540}" --done results --dataset-dir /tmp/ds
   exit
 fi

@@ -157,11 +157,12 @@ def device_info(num_devices: int) -> dict:
 
 
 def make_summary(cfg: TrainConfig, evaluations: list[tuple[int, np.ndarray]], *, dataset_transitions: int,
-                 num_devices: int, wall_clock_s: dict, source: str) -> dict:
+                 num_devices: int, wall_clock_s: dict, source: str, commit: tuple | None = None) -> dict:
     """The summary of a finished run. evaluations: (updates, success [seeds, tasks]) in update
     order; dataset_transitions: the training file's size; wall_clock_s: {'total': s, 'compile':
-    s or None, ...} (seconds, as measured)."""
-    commit, dirty = git_commit()
+    s or None, ...} (seconds, as measured); commit: git_commit() read when the run started (the
+    code that ran; the tree may change while it runs), else read now."""
+    commit, dirty = commit or git_commit()
     summary = dict(
         ledger_version=VERSION, protocol=cfg.protocol, dataset=cfg.env, dataset_transitions=int(dataset_transitions),
         agent=cfg.agent,

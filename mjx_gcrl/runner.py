@@ -146,11 +146,11 @@ def _compile_s(first: list[float], rest: list[float]):
 
 
 def write_summary(cfg: TrainConfig, run_dir: str, dataset_transitions: int, num_devices: int, wall_clock_s: dict,
-                  source: str) -> dict:
+                  source: str, commit: tuple | None = None) -> dict:
     """The run's ledger summary, from its eval.csv, into run_dir/summary.json (atomically)."""
     summary = ledger.make_summary(cfg, _evaluations(os.path.join(run_dir, 'eval.csv'), cfg),
                                   dataset_transitions=dataset_transitions, num_devices=num_devices,
-                                  wall_clock_s=wall_clock_s, source=source)
+                                  wall_clock_s=wall_clock_s, source=source, commit=commit)
     path = os.path.join(run_dir, ledger.SUMMARY_FILE)
     atomic_write(path, ledger.dumps(summary, path))
     return summary
@@ -170,12 +170,13 @@ def train_run(cfg: TrainConfig, log=print, source: str = 'train.py') -> dict:
             cfg = dataclasses.replace(config.from_json(f.read(), cfg_path), resume=None, progress=cfg.progress,
                                       devices=cfg.devices, distributed=cfg.distributed)
     else:
-        ledger.check_protocol(config.check(cfg))
+        config.check(cfg)
         run_dir = cfg.run_dir or os.path.join('runs', f'{cfg.env}-{cfg.agent}-{time.strftime("%Y%m%d-%H%M%S")}')
         if os.path.isdir(os.path.join(run_dir, 'checkpoints')) and os.listdir(os.path.join(run_dir, 'checkpoints')):
             raise FileExistsError(f'{run_dir} already holds a run; continue it with --resume {run_dir} '
                                   'or choose another --run-dir')
-    ledger.check_protocol(cfg)
+    ledger.check_protocol(cfg)  # a protocol's settings, before anything is written or compiles
+    commit = ledger.git_commit() if _writes() else None  # the code that runs, before the tree can change
     os.makedirs(run_dir, exist_ok=True)
     cfg = dataclasses.replace(cfg, run_dir=run_dir)
 
@@ -261,7 +262,7 @@ def train_run(cfg: TrainConfig, log=print, source: str = 'train.py') -> dict:
         compile_s = _compile_s([chunk_s[0], eval_s[0]], [chunk_s[1:], eval_s[1:]]) if chunk_s and eval_s else None
         wall = dict(total=summary['wall_clock_s'], compile=compile_s, train=sum(chunk_s), eval=sum(eval_s))
         write_summary(cfg, run_dir, int(ds.observations.shape[0]), tr.mesh.size, wall,
-                      source=source + (f' (resumed at update {start_step})' if start_step else ''))
+                      source=source + (f' (resumed at update {start_step})' if start_step else ''), commit=commit)
     return summary
 
 

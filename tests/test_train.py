@@ -93,6 +93,11 @@ def test_resume_gives_the_same_numbers(small_cfg, cheap_eval, tmp_path, monkeypa
     assert read(cut, 'eval.csv') == read(str(tmp_path / 'full'), 'eval.csv')
     res = json.load(open(os.path.join(cut, 'results.json')))
     assert set(res['tasks']) == {f'task{i}' for i in range(1, 6)} and 'config' in res
+    # the resumed run's ledger summary holds the evaluation from before the cut too
+    summary = lambda d: json.load(open(os.path.join(d, 'summary.json')))  # noqa: E731
+    assert summary(cut)['evaluations'] == summary(str(tmp_path / 'full'))['evaluations']
+    assert [e['updates'] for e in summary(cut)['evaluations']] == [20, 40]
+    assert summary(cut)['source'] == 'train.py (resumed at update 20)'
     assert len(res['per_seed']) == 2
     # eval.py's path: restore the latest checkpoint into a template and evaluate again
     from mjx_gcrl.evaluate_run import evaluate_run
