@@ -15,7 +15,8 @@ seeds whose job fits the budget alone. An agent's later jobs of the same size in
 reuse its compiled programs. --done DIR skips the jobs whose
 summary is already under DIR (results/), so a later call goes on where the last one ended.
 --time-budget-s starts a job only if its estimate (ESTIMATE: measured H100 rates) fits what
-is left; the jobs that do not fit are listed in the table as left for a later call.
+is left; the jobs that do not fit are listed in the table as left for a later call. A job's seeds
+split over the visible GPUs (TrainConfig.devices 0), and the estimate divides them likewise.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import shutil
 import time
 
 from bench.common import table
-from mjx_gcrl import collect, ledger
+from mjx_gcrl import collect, ledger, sharding
 from mjx_gcrl.config import TrainConfig
 from mjx_gcrl.runner import atomic_write, train_run
 
@@ -83,18 +84,21 @@ def fitting_seeds(dataset: str, agent: str, cfg: TrainConfig, seeds: int, budget
     """The most seeds, a divisor of seeds, whose job fits budget_s alone in a call (its
     collection and compiles included), by its estimate; 1 where none does."""
     for n in sorted((d for d in range(1, seeds + 1) if seeds % d == 0), reverse=True):
-        if estimate_s(Job(dataset, agent, 0, n), cfg, collected=False, compiled=False) <= budget_s:
+        devices = sharding.mesh_size(cfg.devices, n)
+        if estimate_s(Job(dataset, agent, 0, n), cfg, collected=False, compiled=False, devices=devices) <= budget_s:
             return n
     return 1
 
 
-def estimate_s(job: Job, cfg: TrainConfig, collected: bool, compiled: bool) -> float:
-    """Seconds job is expected to take on one H100 (ESTIMATE)."""
+def estimate_s(job: Job, cfg: TrainConfig, collected: bool, compiled: bool, devices: int = 1) -> float:
+    """Seconds job is expected to take on `devices` H100s (ESTIMATE): its seeds split evenly
+    over them, each device at the rate of its share."""
     body = job.dataset.split('maze-')[0]
     n_evals = -(-cfg.train_steps // cfg.eval_interval)
-    rate = ESTIMATE['rate'][job.agent] * min(1.0, (job.seeds / 4) ** 0.3)
+    per_device = job.seeds / devices
+    rate = ESTIMATE['rate'][job.agent] * min(1.0, (per_device / 4) ** 0.3)
     return (0 if collected else ESTIMATE['collect_s'][body]) + (0 if compiled else ESTIMATE['compile_s']) \
-        + job.seeds * cfg.train_steps / rate + n_evals * ESTIMATE['eval_s'][body] * max(job.seeds / 4, 0.5)
+        + per_device * cfg.train_steps / rate + n_evals * ESTIMATE['eval_s'][body] * max(per_device / 4, 0.5)
 
 
 def done_jobs(done_dir: str | None, cfg: TrainConfig) -> list[dict]:
@@ -181,7 +185,7 @@ def main(argv=None, log=print):
         if is_done(job, done):
             rows.append([job.dataset, job.agent, seeds_txt, '', '', '', '', '', '', f'done before (in {a.done})'])
             continue
-        est = estimate_s(job, cfg, have_data, programs in compiled)
+        est = estimate_s(job, cfg, have_data, programs in compiled, sharding.mesh_size(cfg.devices, job.seeds))
         left = None if a.time_budget_s is None else a.time_budget_s - (time.perf_counter() - t_start)
         if left is not None and est > left:
             rows.append([job.dataset, job.agent, seeds_txt, '', '', '', '', '', '',

@@ -125,6 +125,9 @@ def test_jobs_order_and_estimates():
                                 + 4 * e['eval_s']['point'])
     assert protocol.estimate_s(jobs[1], cfg, True, True) == pytest.approx(est - e['collect_s']['point']
                                                                          - e['compile_s'])
+    # 4 seeds over 4 devices: one seed's work each, at one seed's (slower) rate
+    assert protocol.estimate_s(jobs[1], cfg, True, True, devices=4) == pytest.approx(
+        1e5 / (e['rate']['pi-hiql'] * 0.25 ** 0.3) + 4 * e['eval_s']['point'] * 0.5)
     with pytest.raises(SystemExit, match='must divide'):
         protocol.jobs_for([('pointmaze-medium-navigate', ('hiql',))], 8, 3)
     rows = [pair for r in (1, 2, 3) for pair in protocol.ROWS[r]]
