@@ -232,6 +232,9 @@ def plot_curves(rows: list[Row], path: str) -> str:
 def report(paths, out: str) -> tuple[str, str]:
     """Write out/results.md, then out/curves.png; returns their paths."""
     from mjx_gcrl.runner import atomic_write
+    if not paths:
+        raise LedgerError('no paths given: name run directories, summary files or directories holding them '
+                          '(e.g. results/)')
     rows = merge(load(paths))
     os.makedirs(out, exist_ok=True)
     md = os.path.join(out, 'results.md')

@@ -260,6 +260,8 @@ def test_paths_that_are_no_run_nor_summary_are_refused_by_name(tmp_path, capsys)
             report.load([path])
     with pytest.raises(SystemExit, match=re.escape(str(tmp_path / 'empty'))):
         report.main([str(tmp_path / 'empty'), '--out', str(tmp_path / 'rep')])
+    with pytest.raises(SystemExit, match='no paths given'):
+        report.main(['--out', str(tmp_path / 'rep')])
     assert not (tmp_path / 'rep').exists()
 
 
