@@ -273,7 +273,7 @@ def test_curves_need_matplotlib_and_say_so(tmp_path, monkeypatch):
     assert (tmp_path / 'rep' / 'results.md').is_file()  # the table is written first
 
 
-def test_protocols_are_checked_before_anything_runs(monkeypatch):
+def test_protocols_are_checked_before_anything_runs(monkeypatch, tmp_path):
     ok = TrainConfig(protocol='100k', train_steps=100_000, eval_interval=25_000, seeds=4, seed=4)
     assert ledger.check_protocol(ok) is ok
     with pytest.raises(ValueError, match=r"protocol '100k'.*train_steps=1000 \(the protocol has 100000\)"):
@@ -284,8 +284,14 @@ def test_protocols_are_checked_before_anything_runs(monkeypatch):
     with pytest.raises(ValueError, match='unknown protocol .nope.; known: 100k, cpu-smoke, custom'):
         ledger.check_protocol(TrainConfig(protocol='nope'))
     from mjx_gcrl import runner
+
+    def no_dataset(*a, **k):
+        raise AssertionError('train_run reached the dataset before checking the protocol')
+    monkeypatch.setattr(runner, 'ensure_dataset', no_dataset)
     with pytest.raises(ValueError, match="protocol 'cpu-smoke'"):  # refused before any dataset or compile
-        runner.train_run(TrainConfig(env='pointmaze-tiny-navigate', protocol='cpu-smoke', dataset_dir='/nonexistent'))
+        runner.train_run(TrainConfig(env='pointmaze-tiny-navigate', protocol='cpu-smoke', run_dir=str(tmp_path / 'r'),
+                                     dataset_dir=str(tmp_path / 'ds')))
+    assert not (tmp_path / 'r').exists()
 
 
 def test_commit_when_git_is_missing_or_named(monkeypatch):
