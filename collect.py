@@ -36,7 +36,7 @@ class CollectConfig:
     seed: Optional[int] = None
     """Seed (default: the card's)."""
     chunk_episodes: Optional[int] = None
-    """Episodes per compiled chunk (default: from the device's memory, mjx_gcrl.collect.plan_chunks;
+    """Episodes per compiled chunk (default: from the device's memory, mjx_gcrl.collect_run.plan_chunks;
     a resumed collection keeps its own)."""
     output: Literal['auto', 'npz', 'shards'] = 'auto'
     """npz: one OGBench .npz per split; shards: NAME-v0.shards/ plus NAME-v0[-val].index.json;

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_gcrl import checkpoint, config, data, evaluate, runner, trainer
+from mjx_gcrl import checkpoint, config, data, evaluate, runner
 from mjx_gcrl.env import mazes
 from mjx_gcrl.config import TrainConfig
 from mjx_gcrl.evaluate_run import _ogbench_eval
@@ -61,31 +61,6 @@ def small_cfg(tiny_dataset_dir):
                        dataset_dir=tiny_dataset_dir, **{**TINY, 'eval_episodes': 2, 'eval_episode_length': 30})
 
 
-@pytest.fixture
-def cheap_eval(monkeypatch):
-    """The host-loop tests check chunks, checkpoints, resume and files, not rollouts, so the
-    Trainers they build get an evaluator without physics (nothing of MJX compiles): each task
-    scores 0.5 + 0.5 tanh(a . u), a the policy's action at the task's start and goal and u
-    the unit vector from the start to the goal; a continuous function of the trained
-    parameters, so equal numbers mean equal parameters. The Trainer cache is emptied before
-    and after, so no other test gets these Trainers."""
-    def make_evaluate(env, num_episodes, episode_length=None, mesh=None):
-        del num_episodes, episode_length, mesh
-
-        def run(policy, key):
-            init, goal = env.task_init, env.task_goal
-            a = jax.vmap(policy)(init, goal, jax.random.split(key, env.num_tasks))
-            u = (goal - init) / jnp.linalg.norm(goal - init, axis=-1, keepdims=True)
-            per_task = 0.5 + 0.5 * jnp.tanh(jnp.sum(a * u, -1))
-            return dict(success=per_task.mean(), per_task=per_task, steps=jnp.zeros(env.num_tasks))
-        return run
-
-    trainer._cached_trainer.cache_clear()
-    monkeypatch.setattr(evaluate, 'make_evaluate', make_evaluate)
-    yield
-    trainer._cached_trainer.cache_clear()
-
-
 def test_vmapped_seeds_equal_separate_runs(small_cfg, tiny_dataset_dir):
     ds = data.load_dataset(os.path.join(tiny_dataset_dir, 'pointmaze-tiny-navigate-v0.npz'))
     tr2 = trainer_for(small_cfg)
@@ -120,6 +95,11 @@ def test_resume_gives_the_same_numbers(small_cfg, cheap_eval, tmp_path, monkeypa
     assert read(cut, 'eval.csv') == read(str(tmp_path / 'full'), 'eval.csv')
     res = json.load(open(os.path.join(cut, 'results.json')))
     assert set(res['tasks']) == {f'task{i}' for i in range(1, 6)} and 'config' in res
+    # the resumed run's ledger summary holds the evaluation from before the cut too
+    summary = lambda d: json.load(open(os.path.join(d, 'summary.json')))  # noqa: E731
+    assert summary(cut)['evaluations'] == summary(str(tmp_path / 'full'))['evaluations']
+    assert [e['updates'] for e in summary(cut)['evaluations']] == [20, 40]
+    assert summary(cut)['source'] == 'train.py (resumed at update 20)'
     assert len(res['per_seed']) == 2
     # eval.py's path: restore the latest checkpoint into a template and evaluate again
     from mjx_gcrl.evaluate_run import evaluate_run
