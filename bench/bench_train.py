@@ -4,6 +4,7 @@ The baseline is the pattern of the reference implementation: numpy goal relabell
 the host for every update, then one jitted update call per batch.
 
   python bench/bench_train.py [--env pointmaze-medium-navigate] [--agents pi-hiql hiql]
+  python bench/bench_train.py --agents hiql gcbc gciql pi-gciql crl --configs bfloat16:8 --host-updates 0
 """
 
 import argparse
@@ -16,6 +17,7 @@ import numpy as np
 
 from bench.common import table, train_config
 from mjx_gcrl import collect, data
+from mjx_gcrl.agents import AGENTS
 from mjx_gcrl.config import TrainConfig, resolve_frozen_kernel
 from mjx_gcrl.trainer import Trainer, seed_keys
 
@@ -52,7 +54,7 @@ def host_sample(rng, d, batch, c):
 def main():
     p = argparse.ArgumentParser()
     p.add_argument('--env', default='pointmaze-medium-navigate')
-    p.add_argument('--agents', nargs='+', default=['pi-hiql', 'hiql'])
+    p.add_argument('--agents', nargs='+', default=['pi-hiql', 'hiql'], help="agent names, or 'all' (the registry)")
     p.add_argument('--chunk', type=int, default=1000)
     p.add_argument('--host-updates', type=int, default=300)
     p.add_argument('--dataset-dir', default='datasets')
@@ -61,6 +63,8 @@ def main():
                    help='dtype:seeds[:unfold|:fold|:foldout][:xla|:pallas|:auto], e.g. bfloat16:8:unfold '
                         '(unfold / fold / foldout: TrainConfig.fold_norm none / weights (default) / output; '
                         'xla / pallas / auto: TrainConfig.frozen_kernel, default auto: pallas on a GPU in bfloat16)')
+    p.add_argument('--hidden-dims', type=int, nargs='+', default=None, help='every MLP (default: 512 512 512)')
+    p.add_argument('--batch-size', type=int, default=1024)
     p.add_argument('--label', default='', help='what differs in this run (e.g. its XLA_FLAGS), for the table')
     p.add_argument('--out-name', default='bench_train.md')
     a = p.parse_args()
@@ -73,18 +77,19 @@ def main():
         ds = data.dataset_from_arrays(collect.collect(collect.load_recipe(a.env), num_episodes=a.num_episodes))
     host = {k: np.asarray(v) for k, v in dataclasses.asdict(ds).items()}
     rows = []
-    for agent in a.agents:
+    for agent in (sorted(AGENTS) if a.agents == ['all'] else a.agents):
         cfg = TrainConfig(env=a.env, agent=agent, seeds=1, log_interval=a.chunk, eval_interval=a.chunk,
-                          train_steps=a.chunk, progress=False)
-        tr = Trainer(cfg)
-        st = tr.init(seed_keys(cfg), tr.geometry(ds))
-        one = jax.tree.map(lambda x: x[0], st.agent)
-        upd = jax.jit(lambda ag, b: ag.update(b))
-        rng = np.random.default_rng(0)
-        one, _ = upd(one, host_sample(rng, host, cfg.batch_size, tr.sampler_cfg))
-        jax.block_until_ready(one)
+                          train_steps=a.chunk, batch_size=a.batch_size,
+                          hidden_dims=None if a.hidden_dims is None else tuple(a.hidden_dims), progress=False)
         base = None
-        if a.host_updates:
+        if a.host_updates:  # (no compile of the host loop's update without it)
+            tr = Trainer(cfg)
+            st = tr.init(seed_keys(cfg), tr.geometry(ds))
+            one = jax.tree.map(lambda x: x[0], st.agent)
+            upd = jax.jit(lambda ag, b: ag.update(b))
+            rng = np.random.default_rng(0)
+            one, _ = upd(one, host_sample(rng, host, cfg.batch_size, tr.sampler_cfg))
+            jax.block_until_ready(one)
             t0 = time.perf_counter()
             for _ in range(a.host_updates):
                 one, info = upd(one, host_sample(rng, host, cfg.batch_size, tr.sampler_cfg))
@@ -113,10 +118,11 @@ def main():
                              s, f'{ups:,.0f}',
                              f'{ups * s:,.0f}', f'{ups * s / base:.1f}x' if base else '-',
                              # the same seeds and batches in every config: what it computes, side by side
-                             f"{float(np.mean(m['value/loss'])):.4f}", f"{float(np.mean(m['total_loss'])):.4f}"])
+                             f"{float(np.mean(m['value/loss'])):.4f}" if 'value/loss' in m else '-',  # GCBC, CRL: no V
+                             f"{float(np.mean(m['total_loss'])):.4f}"])
                 print(rows[-1], flush=True)
     label = f' ({a.label})' if a.label else ''
-    table(f'training throughput{label}, {a.env}, batch 1024, on {jax.devices()[0].device_kind}',
+    table(f'training throughput{label}, {a.env}, batch {a.batch_size}, on {jax.devices()[0].device_kind}',
           ['agent', 'loop', 'dtype', 'seeds', 'updates/s', 'seed-updates/s', 'vs host loop',
            f'value loss, updates {a.chunk + 1}-{2 * a.chunk}', 'total loss'], rows, a.out_name)
 

@@ -11,6 +11,9 @@
 #   bash bench/run_all.sh reference  # learning parity beside the reference implementations in REF (~8 min; REF_AGENTS, REF_SEEDS, REF_STEPS)
 #   bash bench/run_all.sh ant-train  # HIQL beside Pi-HIQL on antmaze-large-navigate (ENV=... for another maze, e.g.
 #                                    # pointmaze-medium-navigate; DTYPE, BUDGET), 4 seeds, equal updates in a time budget
+#   bash bench/run_all.sh zoo        # every agent: seed-updates/s of 8 seeds (ZOO_CONFIGS) beside HIQL's on GPU 0, while
+#                                    # the others train each agent 50k updates x 4 seeds on pointmaze-medium-navigate and
+#                                    # evaluate it, published 1M figures beside (~9 min on 8 GPUs; ZOO_AGENTS, ZOO_STEPS)
 set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 OUT=${OUT:-bench/out}; mkdir -p "$OUT"; export OUT
@@ -71,6 +74,17 @@ if [ "${1:-}" = protocol ]; then
   exit
 fi
 nvidia-smi --query-gpu=name --format=csv,noheader
+if [ "${1:-}" = zoo ]; then
+  timeout 120 python3 collect.py --dataset pointmaze-medium-navigate --out-dir /tmp/ds 2>&1 | grep -v -i warp | tail -2
+  n=$(nvidia-smi -L | grep -c '^GPU ')
+  agents=${ZOO_AGENTS:-all}
+  CUDA_VISIBLE_DEVICES=0 run 540 bench/bench_train.py --agents ${ZOO_TRAIN_AGENTS:-hiql gcbc gciql pi-gciql crl} \
+      --chunk 500 --host-updates 0 --configs ${ZOO_CONFIGS:-bfloat16:8} --dataset-dir /tmp/ds --out-name zoo_train.md &
+  run 570 bench/learning_check.py --agents $agents --seeds 4 --train-steps "${ZOO_STEPS:-50000}" --dataset-dir /tmp/ds \
+      --gpus $(seq -s ' ' 1 $((n - 1))) --agent-timeout-s 560 &
+  wait; fold
+  exit
+fi
 if [ "${1:-}" = ant ]; then
   run 90 bench/bench_ant.py --layouts medium --batch 1024 --walls local --ogbench-steps 1000 --steps 20 --diagnose
   run 150 bench/bench_collect.py --dataset antmaze-large-navigate --walls local --ogbench-steps 1000 --repeats 1

@@ -20,7 +20,8 @@ class TrainConfig:
     env: str = 'pointmaze-medium-navigate'
     """Dataset name (a card in datasets/, e.g. pointmaze-large-stitch); it also names the env."""
     agent: str = 'pi-hiql'
-    """Agent: hiql, pi-hiql, gcivl or pi-gcivl (pi- = Eikonal regulariser, constant speed, weight 1)."""
+    """Agent, a name in `mjx_gcrl.agents.AGENTS` (e.g. hiql, gcivl, gciql, gcbc, crl; pi- =
+    Eikonal regulariser, constant speed, weight 1); an unknown name lists them all."""
     seeds: int = 1
     """Number of seeds trained together in one program (vmapped)."""
     seed: int = 0
@@ -62,9 +63,10 @@ class TrainConfig:
     discount: Optional[float] = None
     """Override the preset discount (0.99; 0.995 on giant and humanoid mazes)."""
     value_goal_probs: Optional[tuple[float, float, float]] = None
-    """Value-goal mix (current state, same-trajectory future, random state); preset 0.2 0.5 0.3."""
+    """Value-goal mix (current state, same-trajectory future, random state); preset 0.2 0.5 0.3, CRL 0 1 0."""
     actor_goal_probs: Optional[tuple[float, float, float]] = None
-    """Actor-goal mix (current, trajectory, random); preset 0 1 0, stitch 0 0.5 0.5, explore 0 0 1."""
+    """Actor-goal mix (current, trajectory, random); preset 0 1 0, stitch 0 0.5 0.5, explore 0 0 1
+    (GCBC: 0 1 0 on every dataset, as OGBench runs it)."""
     dtype: Literal['float32', 'bfloat16'] = 'float32'
     """Matmul compute dtype of the networks (parameters stay float32)."""
     fold_norm: Literal['none', 'weights', 'output'] = 'weights'
@@ -162,11 +164,20 @@ def chunk_steps(cfg: TrainConfig) -> int:
     return min(cfg.log_interval, cfg.eval_interval, cfg.train_steps)
 
 
+DDPGBC_ALPHAS = {
+    'gciql': dict(point=0.003, ant=0.3, humanoid=0.1, ant_explore=0.01),
+    'crl': dict(point=0.03, ant=0.1, humanoid=0.1, ant_explore=0.003),
+}
+"""OGBench's behaviour-cloning weight of the DDPG+BC actors per body (hyperparameters.sh),
+with the ant's explore datasets apart; pi- agents take their plain form's."""
+
+
 def presets(cfg: TrainConfig):
     """OGBench's per-dataset flags -> (agent config, sampler config). The only place derived
     hyper-parameters are computed."""
     body, maze, kind = parse_env_name(cfg.env)
     is_hiql = cfg.agent.endswith('hiql')
+    family = cfg.agent.removeprefix('pi-')
     discount = cfg.discount or (0.995 if maze == 'giant' or body == 'humanoid' else 0.99)
     over: dict = dict(discount=discount, dtype=cfg.dtype, fold_norm=cfg.fold_norm,
                       frozen_kernel=resolve_frozen_kernel(cfg))
@@ -174,15 +185,30 @@ def presets(cfg: TrainConfig):
         over.update(actor_hidden_dims=tuple(cfg.hidden_dims), value_hidden_dims=tuple(cfg.hidden_dims))
     if kind == 'explore' and is_hiql:
         over.update(low_alpha=10.0, high_alpha=10.0)
-    acfg = agents.agent_config(cfg.agent, **over)
-    eik = acfg.eikonal
+    if family in DDPGBC_ALPHAS:
+        alphas = DDPGBC_ALPHAS[family]
+        over['alpha'] = alphas.get(f'{body}_{kind}', alphas[body])
+    fields = agents.config_fields(cfg.agent)
+    if cfg.frozen_kernel in ('pallas', 'interpret') and 'frozen_kernel' not in fields:
+        raise ValueError(f'agent {cfg.agent!r} has no value-net pass without gradient, so frozen_kernel '
+                         f'{cfg.frozen_kernel!r} has nothing to run; pass --frozen-kernel auto or xla')
+    # Agents without a value net, a discount or frozen passes (GCBC, CRL) take what they have.
+    acfg = agents.agent_config(cfg.agent, **{k: v for k, v in over.items() if k in fields})
     changes = {k: v for k, v in dict(weight=cfg.eikonal_weight, speed=cfg.eikonal_speed,
                                      variant=cfg.eikonal_variant, obstacle=cfg.eikonal_obstacle).items()
                if v is not None}
     if changes:
-        acfg = dataclasses.replace(acfg, eikonal=dataclasses.replace(eik, **changes))
+        if 'eikonal' not in fields:
+            with_eik = sorted(a for a in agents.AGENTS if 'eikonal' in agents.config_fields(a))
+            raise ValueError(f'agent {cfg.agent!r} has no Eikonal term, so --eikonal-* flags do not apply; '
+                             f'agents with one: {", ".join(with_eik)}')
+        acfg = dataclasses.replace(acfg, eikonal=dataclasses.replace(acfg.eikonal, **changes))
     samp = dict(discount=discount, subgoal_steps=100 if body == 'humanoid' else 25)
-    if kind == 'stitch':
+    if family == 'crl':  # its positives: a future state of the row's own trajectory, never the state itself
+        samp.update(value_p_curgoal=0.0, value_p_trajgoal=1.0, value_p_randomgoal=0.0)
+    if family == 'gcbc':
+        pass  # OGBench runs GCBC with trajectory goals on every dataset
+    elif kind == 'stitch':
         samp.update(actor_p_trajgoal=0.5, actor_p_randomgoal=0.5)
     elif kind == 'explore':
         samp.update(actor_p_trajgoal=0.0, actor_p_randomgoal=1.0)

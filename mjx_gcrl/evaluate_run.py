@@ -43,6 +43,8 @@ def evaluate_run(run_dir: str, eval_episodes: int | None = None, step: int | Non
         if tr.obs_dim != 2:
             raise ValueError('--value-maps draws V over xy, so it needs a point maze (2-d observations)')
         agent = jax.tree.map(lambda x: x[0], states.agent)
+        if 'value' not in agent.params:
+            raise ValueError(f'--value-maps draws V(s, g), and agent {cfg.agent!r} has no state-value net')
         for t, goal in enumerate(np.asarray(tr.env.task_goal), 1):
             plots.save_value_map(os.path.join(run_dir, f'value-task{t}-{step}.png'), agent, tr.env.maze, goal,
                                  title=f'{cfg.env} {cfg.agent} task{t}, step {step}')

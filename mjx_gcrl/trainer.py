@@ -82,7 +82,8 @@ class Trainer:
     # --- pieces (pure) ------------------------------------------------------------------
 
     def geometry(self, dataset: data.Dataset):
-        if not self.agent_cfg.eikonal.needs_geometry:
+        eik = getattr(self.agent_cfg, 'eikonal', None)  # GCBC and CRL have none
+        if eik is None or not eik.needs_geometry:
             return None
         return eikonal.make_geometry(self.env.maze, dataset.observations)
 

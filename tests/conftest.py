@@ -46,4 +46,7 @@ _LONGEST_FIRST = ('test_tiny_maze_learns_in_one_program', 'test_resume_gives_the
 
 
 def pytest_collection_modifyitems(items):
-    items.sort(key=lambda it: _LONGEST_FIRST.index(it.name) if it.name in _LONGEST_FIRST else len(_LONGEST_FIRST))
+    def rank(it):  # parametrised tests by their function's name
+        name = getattr(it, 'originalname', it.name)
+        return _LONGEST_FIRST.index(name) if name in _LONGEST_FIRST else len(_LONGEST_FIRST)
+    items.sort(key=rank)

@@ -22,25 +22,76 @@ TINY = dict(env='pointmaze-tiny-navigate', batch_size=256, hidden_dims=(64, 64),
             eval_episode_length=100, progress=False)
 
 
-def test_tiny_maze_learns_in_one_program():
-    """Collection + 3000 updates + evaluation compiled as one program, 2 seeds.
+ZOO = {'gcbc': (4000, 0.02), 'gciql': (2000, 0.15), 'pi-gciql': (3000, 0.05), 'crl': (1000, 0.1)}
+"""The other agents of the tiny maze's learning test: (updates, least success of seed 0)."""
+ZOO_NETS = dict(hidden_dims=(64, 64), batch_size=256)
 
-    Threshold 80%: the tiny maze's tasks need 2-4 cells of travel around a pillar, which
+
+def joint_evaluate(env, num_episodes, length):
+    """Several agents' deterministic policies in one MJX evaluation program: (a tuple of A
+    single-seed agents, keys [A]) -> per-task success [A, tasks]. Under vmap over the agent
+    index lax.switch computes every policy and selects one, so the env's step compiles once
+    for any number of agents; agent i is evaluated with keys[i] as a Trainer evaluates a seed."""
+    run = evaluate.make_evaluate(env, num_episodes, length)
+
+    @jax.jit
+    def joint(agents, keys):
+        def per_agent(i, key):
+            def policy(obs, goal, k):
+                branches = [lambda o, g, k_, a=a: a.sample_actions(o, g, k_, temperature=0.0) for a in agents]
+                return jax.lax.switch(i, branches, obs, goal, k)
+            return run(policy, key)['per_task']
+        return jax.vmap(per_agent)(jnp.arange(len(agents)), keys)
+
+    return joint
+
+
+def test_tiny_maze_learns_in_one_program(tiny_dataset_dir):
+    """Pi-HIQL: collection + 3000 updates + evaluation compiled as one program, 2 seeds; and
+    GCBC, GCIQL, Pi-GCIQL and CRL (seed 0) trained by the Trainer's chunks on the session's
+    tiny dataset. Every agent, untrained and trained, is then evaluated on the same tasks (the
+    same evaluation key per seed, so the same starts and goals) in one MJX program.
+
+    Pi-HIQL, threshold 80%: the tiny maze's tasks need 2-4 cells of travel around a pillar, which
     the untrained policy never solves (checked below) and the BFS oracle always does; a
-    working learner clears 80% by 3000 updates on every seed we tried."""
+    working learner clears 80% by 3000 updates on every seed we tried. The others: an
+    untrained actor's mean is near 0 (its output layer starts at 1e-2 scale), so it stays
+    put and solves none (checked); each trains only as long as it takes to clear its
+    threshold with margin (`ZOO`), so an agent whose losses do not learn fails it."""
     cfg = TrainConfig(agent='pi-hiql', seeds=2, train_steps=3000, eval_interval=3000, log_interval=1500, **TINY)
     tr, train = make_train(cfg)
     states, evals, metrics = jax.jit(train)(seed_keys(cfg))
     success = np.asarray(evals['success'])  # [evals, seeds]
     assert success.shape == (1, 2)
     assert (success[-1] >= 0.8).all(), success
-    # Step 0 on the same tasks (the same evaluation keys, so the same starts and goals): the
-    # untrained seeds solve almost none of them.
-    untrained = tr.evaluate(tr.init(seed_keys(cfg), None), eval_keys(seed_keys(cfg), 3000))
-    before = np.asarray(untrained['success'])
-    assert (before <= 0.2).all() and (success[-1] >= before + 0.6).all(), (before, success)
+    keys = seed_keys(cfg)
+    ds = data.load_dataset(os.path.join(tiny_dataset_dir, 'pointmaze-tiny-navigate-v0.npz'))
+    seed = lambda tree, i: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
+    start = tr.init(keys, None).agent
+    untrained, trained = [seed(start, 0), seed(start, 1)], [seed(states.agent, 0), seed(states.agent, 1)]
+    for name, (updates, _) in ZOO.items():
+        zcfg = dataclasses.replace(cfg, agent=name, seeds=1, train_steps=updates, eval_interval=updates,
+                                   log_interval=updates, dataset_dir=tiny_dataset_dir, **ZOO_NETS)
+        ztr = Trainer(zcfg)
+        zstart = ztr.init(keys[:1], None)
+        zend, m = ztr.run_chunk(zstart, ds)
+        assert int(np.sum(m['nonfinite'])) == 0 and int(zend.step[0]) == updates, name
+        untrained.append(seed(zstart.agent, 0))
+        trained.append(seed(zend.agent, 0))
+    joint = joint_evaluate(tr.env, cfg.eval_episodes, cfg.eval_episode_length)
+    ev_keys = eval_keys(keys, 3000)
+    ev_keys = jnp.concatenate([ev_keys, jnp.repeat(ev_keys[:1], len(ZOO), 0)])  # every seed 0 alike
+    before = np.asarray(joint(tuple(untrained), ev_keys)).mean(-1)  # [agents]
+    after_tasks = np.asarray(joint(tuple(trained), ev_keys))
+    after = after_tasks.mean(-1)
+    # the joint program evaluates as the Trainer does: Pi-HIQL's in-program results again
+    np.testing.assert_allclose(after_tasks[:2], np.asarray(evals['per_task'])[-1], atol=0.101)
+    # Step 0 on the same tasks: the untrained seeds solve almost none of them.
+    assert (before[:2] <= 0.2).all() and (success[-1] >= before[:2] + 0.6).all(), (before, success)
     per_task = np.asarray(evals['per_task'])[-1]  # [seeds, tasks]: every task is learnt
     assert (per_task >= 0.5).all(), per_task
+    for i, (name, (_, least)) in enumerate(ZOO.items(), 2):
+        assert before[i] == 0 and after[i] >= least, (name, before[i], after[i])
     assert np.isfinite(np.asarray(metrics['value/loss'])).all()
     assert int(states.step[0]) == 3000
     # The learned value is distance-like: higher next to the goal than across the maze.
@@ -84,7 +135,9 @@ def cheap_eval(monkeypatch):
     trainer._cached_trainer.cache_clear()
 
 
-def test_vmapped_seeds_equal_separate_runs(small_cfg, tiny_dataset_dir):
+@pytest.mark.parametrize('agent', ['gcivl', 'pi-gciql'])
+def test_vmapped_seeds_equal_separate_runs(small_cfg, tiny_dataset_dir, agent):
+    small_cfg = dataclasses.replace(small_cfg, agent=agent)
     ds = data.load_dataset(os.path.join(tiny_dataset_dir, 'pointmaze-tiny-navigate-v0.npz'))
     tr2 = trainer_for(small_cfg)
     both, _ = tr2.run_chunk(tr2.init(seed_keys(small_cfg), None), ds)
@@ -95,7 +148,11 @@ def test_vmapped_seeds_equal_separate_runs(small_cfg, tiny_dataset_dir):
         np.testing.assert_allclose(np.asarray(a)[1], np.asarray(b)[0], rtol=2e-4, atol=2e-5)
 
 
-def test_resume_gives_the_same_numbers(small_cfg, cheap_eval, tmp_path, monkeypatch):
+@pytest.mark.parametrize('agent', ['gcivl', 'gcbc', 'gciql', 'pi-gciql', 'crl'])
+def test_resume_gives_the_same_numbers(small_cfg, agent, cheap_eval, tmp_path, monkeypatch):
+    """train.py's path (runner.train_run), interrupted after its first checkpoint and resumed,
+    gives an uninterrupted run's numbers and files; eval.py's path restores the checkpoint."""
+    small_cfg = dataclasses.replace(small_cfg, agent=agent)
     full = runner.train_run(dataclasses.replace(small_cfg, run_dir=str(tmp_path / 'full')), log=lambda *_: None)
 
     # Interrupt the second run right after its first checkpoint.

@@ -1,13 +1,16 @@
 """Agent registry: a name maps to (agent class, default config).
 
 `pi-*` agents are the plain ones with the Eikonal regulariser at weight 1 and constant
-speed (the paper's best setting).
+speed (the paper's best setting). GCBC and CRL have no TD value function, so no `pi-` form.
 """
 
 from __future__ import annotations
 
 import dataclasses
 
+from mjx_gcrl.agents.crl import CRLAgent, CRLConfig
+from mjx_gcrl.agents.gcbc import GCBCAgent, GCBCConfig
+from mjx_gcrl.agents.gciql import GCIQLAgent, GCIQLConfig
 from mjx_gcrl.agents.gcivl import GCIVLAgent, GCIVLConfig
 from mjx_gcrl.agents.hiql import HIQLAgent, HIQLConfig
 from mjx_gcrl.agents.eikonal import EikonalConfig
@@ -19,6 +22,10 @@ AGENTS = {
     'pi-hiql': (HIQLAgent, HIQLConfig(eikonal=_PI)),
     'gcivl': (GCIVLAgent, GCIVLConfig()),
     'pi-gcivl': (GCIVLAgent, GCIVLConfig(eikonal=_PI)),
+    'gcbc': (GCBCAgent, GCBCConfig()),
+    'gciql': (GCIQLAgent, GCIQLConfig()),
+    'pi-gciql': (GCIQLAgent, GCIQLConfig(eikonal=_PI)),
+    'crl': (CRLAgent, CRLConfig()),
 }
 
 
@@ -26,6 +33,12 @@ def _lookup(name: str):
     if name not in AGENTS:
         raise ValueError(f'unknown agent {name!r}; valid agents: {", ".join(sorted(AGENTS))}')
     return AGENTS[name]
+
+
+def config_fields(name: str) -> frozenset:
+    """The fields of agent `name`'s config (not every agent has a value net, a discount,
+    frozen passes or an Eikonal term)."""
+    return frozenset(f.name for f in dataclasses.fields(_lookup(name)[1]))
 
 
 def agent_config(name: str, **overrides):
@@ -58,4 +71,5 @@ def make_agent(name: str, key, obs_dim: int, act_dim: int, cfg=None, geometry=No
     return cls.create(key, obs_dim, act_dim, cfg, geometry)
 
 
-__all__ = ['AGENTS', 'agent_config', 'make_agent', 'HIQLAgent', 'HIQLConfig', 'GCIVLAgent', 'GCIVLConfig']
+__all__ = ['AGENTS', 'agent_config', 'config_fields', 'make_agent', 'HIQLAgent', 'HIQLConfig', 'GCIVLAgent',
+           'GCIVLConfig', 'GCBCAgent', 'GCBCConfig', 'GCIQLAgent', 'GCIQLConfig', 'CRLAgent', 'CRLConfig']

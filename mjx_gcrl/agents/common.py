@@ -1,5 +1,5 @@
-"""What the agents share: the IVL value loss, the expectile and AWR losses, the target
-net's Polyak step, the optimiser, and the online value pass with the Eikonal term.
+"""What the agents share: the IVL value loss, the expectile, AWR and DDPG+BC losses, the
+target net's Polyak step, the optimiser, and the online value pass with the Eikonal term.
 
 Each is a pure function of network outputs or parameters (tested against hand-computed
 values in tests/test_agents.py); an algorithm file composes them.
@@ -56,6 +56,34 @@ def actor_info(loss, weights, adv, dist, target):
             'bc_log_prob': dist.log_prob(target).mean(), 'mse': jnp.mean((dist.mode() - target) ** 2)}
 
 
+def ddpgbc_loss(q, log_prob, alpha):
+    """OGBench's DDPG+BC actor loss: -mean(Q) / mean|Q| - alpha * mean(log pi(a_data | s, g)).
+
+    q [B] is the critic at the actor's own actions; the normaliser mean|Q| + 1e-6 carries no
+    gradient, so the Q term's gradient has the same scale whatever the scale of the values
+    (which grows with the horizon), and one alpha weighs behaviour cloning alike on every
+    dataset of a body.
+    """
+    q_loss = -jnp.mean(q) / jax.lax.stop_gradient(jnp.mean(jnp.abs(q)) + 1e-6)
+    bc_loss = -alpha * jnp.mean(log_prob)
+    loss = q_loss + bc_loss
+    return loss, {'loss': loss, 'q_loss': q_loss, 'bc_loss': bc_loss, 'q_mean': jnp.mean(q),
+                  'q_abs_mean': jnp.mean(jnp.abs(q))}
+
+
+def ddpgbc_actor_loss(actor_net, actor_params, q_fn, batch, alpha):
+    """The DDPG+BC actor of GCIQL and CRL: pi(. | s, g) on (observations, actor_goals); the
+    critic `q_fn(actions) -> [B]` (min over its heads, its parameters held fixed) reads the
+    actor's mode clipped to [-1, 1], so the Q term's gradient reaches the actor through its
+    actions only; behaviour cloning on the dataset's actions."""
+    dist = actor_net.apply({'params': actor_params}, jnp.concatenate([batch['observations'], batch['actor_goals']], -1))
+    q = q_fn(jnp.clip(dist.mode(), -1.0, 1.0))
+    log_prob = dist.log_prob(batch['actions'])
+    loss, info = ddpgbc_loss(q, log_prob, alpha)
+    info.update(bc_log_prob=jnp.mean(log_prob), mse=jnp.mean((dist.mode() - batch['actions']) ** 2))
+    return loss, info
+
+
 def polyak(online, target, tau):
     """The target's step towards the online parameters (OGBench passes the pre-update ones)."""
     return jax.tree_util.tree_map(lambda o, t: tau * o + (1 - tau) * t, online, target)
@@ -66,8 +94,8 @@ def prefixed(prefix, info):
 
 
 def trainable(params):
-    """The parameters the optimiser trains: all but the target net's."""
-    return {k: v for k, v in params.items() if k != 'target_value'}
+    """The parameters the optimiser trains: all but the target nets' ('target_*')."""
+    return {k: v for k, v in params.items() if not k.startswith('target_')}
 
 
 def optimizer(cfg) -> optax.GradientTransformation:
