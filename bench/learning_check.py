@@ -70,6 +70,18 @@ def run_agent(a, agent: str) -> dict:
                 compile_s=compile_s, run_s=run_s, device=jax.devices()[0].device_kind)
 
 
+def worker_args(argv):
+    """The command line a worker gets: every option but the scheduling ones (and their values)."""
+    skip = {'--agents', '--gpus', '--out-name', '--agent-timeout-s'}
+    out, keep = [], True
+    for tok in argv:
+        if tok.startswith('--'):
+            keep = tok.split('=')[0] not in skip
+        if keep:
+            out.append(tok)
+    return out
+
+
 def _visible_gpus():
     try:
         out = subprocess.run(['nvidia-smi', '-L'], capture_output=True, text=True, timeout=30).stdout
@@ -140,14 +152,7 @@ def main(argv=None):
         raise SystemExit(f'unknown agent(s) {unknown}; valid: {", ".join(sorted(AGENTS))}')
     names = sorted(names, key=cost, reverse=True)
     gpus = _visible_gpus() if a.gpus is None else a.gpus
-    # what a worker needs: every option but the scheduling ones
-    skip = {'--agents', '--gpus', '--out-name', '--agent-timeout-s'}
-    a.passthrough, keep = [], True
-    for tok in argv:
-        if tok.startswith('--'):
-            keep = tok not in skip
-        if keep:
-            a.passthrough.append(tok)
+    a.passthrough = worker_args(argv)
     results, rows = {}, []
 
     def record(r):

@@ -95,3 +95,24 @@ def test_eikonal_flags_reach_the_agent_config(monkeypatch):
     assert got[0] == dataclasses.replace(default, weight=0.25, speed='linear', variant='hjb', obstacle=True)
     assert got[1] == dataclasses.replace(default, weight=0.5) and got[1].enabled
     assert got[2] == dataclasses.replace(default, weight=1.0, speed='constant') and got[2].enabled
+
+
+def test_every_agent_is_a_train_py_choice(monkeypatch):
+    """train.py --agent NAME takes every agent of the registry to a config that passes
+    the checks (its presets built)."""
+    from mjx_gcrl import config, runner
+    from mjx_gcrl.agents import AGENTS
+
+    seen = []
+
+    def fake_run(cfg):
+        seen.append(cfg)
+        raise ValueError('stop here')
+    monkeypatch.setattr(runner, 'train_run', fake_run)
+    train = _script('train')
+    for name in sorted(AGENTS):
+        with pytest.raises(SystemExit, match='stop here'):
+            train.main(['--agent', name, '--env', 'pointmaze-tiny-navigate'])
+    assert [c.agent for c in seen] == sorted(AGENTS)
+    for cfg in seen:
+        assert type(config.presets(config.check(cfg))[0]) is type(AGENTS[cfg.agent][1])

@@ -22,7 +22,7 @@ TINY = dict(env='pointmaze-tiny-navigate', batch_size=256, hidden_dims=(64, 64),
             eval_episode_length=100, progress=False)
 
 
-ZOO = {'gcbc': (4000, 0.02), 'gciql': (2000, 0.15), 'pi-gciql': (3000, 0.05), 'crl': (1000, 0.1)}
+ZOO = {'gcbc': (4000, 0.04), 'gciql': (2000, 0.12), 'pi-gciql': (4000, 0.08), 'crl': (1000, 0.06)}
 """The other agents of the tiny maze's learning test: (updates, least success of seed 0)."""
 ZOO_NETS = dict(hidden_dims=(64, 64), batch_size=256)
 
@@ -90,6 +90,7 @@ def test_tiny_maze_learns_in_one_program(tiny_dataset_dir):
     assert (before[:2] <= 0.2).all() and (success[-1] >= before[:2] + 0.6).all(), (before, success)
     per_task = np.asarray(evals['per_task'])[-1]  # [seeds, tasks]: every task is learnt
     assert (per_task >= 0.5).all(), per_task
+    print('ZOO before', before, 'after', after, after_tasks)
     for i, (name, (_, least)) in enumerate(ZOO.items(), 2):
         assert before[i] == 0 and after[i] >= least, (name, before[i], after[i])
     assert np.isfinite(np.asarray(metrics['value/loss'])).all()

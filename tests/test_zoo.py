@@ -265,3 +265,63 @@ def test_registry_and_presets():
     with pytest.raises(ValueError, match='has no field'):
         agent_config('gcbc', value_hidden_dims=(8,))
     assert math.isclose(dataclasses.replace(AGENTS['crl'][1], alpha=0.03).alpha, 0.03)
+
+
+# ----------------------------------------------------------------------------------------
+# The GPU benches, at a tiny size on the CPU.
+
+
+def test_bench_train_rows_for_the_new_agents(tiny_dataset_dir, monkeypatch, tmp_path):
+    """bench_train's table: one seed-updates/s row per agent and config, agents without V
+    (GCBC, CRL) print '-' for the value loss. (test_train's small_cfg sizes: its resume test
+    compiles the same training chunks.)"""
+    import json
+    import sys
+
+    from bench import bench_train
+    monkeypatch.setenv('OUT', str(tmp_path))
+    monkeypatch.setattr(sys, 'argv', ['bench_train.py', '--env', 'pointmaze-tiny-navigate', '--agents', 'gcbc', 'crl',
+                                      '--chunk', '20', '--host-updates', '0', '--configs', 'float32:2',
+                                      '--hidden-dims', '64', '64', '--batch-size', '256', '--dataset-dir', tiny_dataset_dir])
+    bench_train.main()
+    res = json.load(open(tmp_path / 'bench_train.json'))
+    rows = {r[0]: r for r in res['rows']}
+    assert set(rows) == {'gcbc', 'crl'} and res['header'][5] == 'seed-updates/s'
+    for r in rows.values():
+        assert r[3] == 2 and float(r[5].replace(',', '')) > 0 and r[7] == '-' and np.isfinite(float(r[8]))
+
+
+def test_learning_check_table(tiny_dataset_dir, monkeypatch, tmp_path):
+    """learning_check: each agent trained and evaluated in one program (here with an
+    evaluator without physics), its row beside the published figure, labelled by source."""
+    import json
+
+    from bench import learning_check
+    from mjx_gcrl import evaluate
+
+    def make_evaluate(env, num_episodes, episode_length=None, mesh=None):
+        def run(policy, key):  # per task: 0.5 + 0.5 tanh(a . u) at the task's start
+            a = jax.vmap(policy)(env.task_init, env.task_goal, jax.random.split(key, env.num_tasks))
+            u = env.task_goal - env.task_init
+            per_task = 0.5 + 0.5 * jnp.tanh(jnp.sum(a * u, -1))
+            return dict(success=per_task.mean(), per_task=per_task, steps=jnp.zeros(env.num_tasks))
+        return run
+
+    monkeypatch.setattr(evaluate, 'make_evaluate', make_evaluate)
+    monkeypatch.setenv('OUT', str(tmp_path))
+    res = learning_check.main(['--env', 'pointmaze-tiny-navigate', '--agents', 'gcbc', '--seeds', '2',
+                               '--train-steps', '4', '--eval-episodes', '1', '--hidden-dims', '8', '--batch-size',
+                               '16', '--dataset-dir', tiny_dataset_dir, '--gpus'])
+    assert res['gcbc']['updates'] == 4 and np.asarray(res['gcbc']['per_task']).shape == (2, 5)
+    table = json.load(open(tmp_path / 'learning_check.json'))
+    assert [r[0] for r in table['rows']] == ['gcbc'] and table['rows'][0][5] == '-'  # nothing published on tiny
+    ns = type('A', (), dict(env='pointmaze-medium-navigate', seeds=2))
+    row = learning_check._row(ns, dict(agent='gciql', updates=10, per_task=[[1, 0, 1, 0, 1], [0] * 5],
+                                       compile_s=1.0, run_s=2.0))
+    assert row[2] == '30.0 +- 30.0' and row[5] == '53 (OGBench)' and row[8] == '10'
+    assert learning_check._row(ns, dict(agent='pi-hiql', updates=1, per_task=[[0] * 5], compile_s=0,
+                                        run_s=1))[5] == '93 (Eikonal paper)'
+    assert learning_check.worker_args(['--agents', 'a', 'b', '--seeds', '4', '--gpus', '1', '2', '--dtype=bfloat16',
+                                       '--out-name=x.md']) == ['--seeds', '4', '--dtype=bfloat16']
+    with pytest.raises(SystemExit, match='unknown agent'):
+        learning_check.main(['--agents', 'sac', '--gpus'])
