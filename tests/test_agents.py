@@ -299,12 +299,12 @@ def test_value_learns_the_fixed_point_of_the_ivl_backup(name):
 
 
 def test_registry():
-    assert set(AGENTS) == {'hiql', 'pi-hiql', 'gcivl', 'pi-gcivl'}
+    assert {'hiql', 'pi-hiql', 'gcivl', 'pi-gcivl'} <= set(AGENTS)  # the others: tests/test_zoo.py
     for name in ('pi-hiql', 'pi-gcivl'):
         eik = AGENTS[name][1].eikonal
         assert eik.weight == 1.0 and eik.speed == 'constant'
     assert AGENTS['hiql'][1].eikonal.weight == 0 and AGENTS['gcivl'][1].expectile == 0.9
-    with pytest.raises(ValueError, match='gcivl, hiql, pi-gcivl, pi-hiql'):
+    with pytest.raises(ValueError, match=', '.join(sorted(AGENTS))):
         make_agent('iql', jax.random.PRNGKey(0), OBS, ACT)
     cfg = agent_config('pi-hiql', value_hidden_dims=[8], eikonal={'speed': 'linear'})
     assert cfg.value_hidden_dims == (8,) and cfg.eikonal.weight == 1.0 and cfg.eikonal.speed == 'linear'

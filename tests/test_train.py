@@ -22,8 +22,10 @@ TINY = dict(env='pointmaze-tiny-navigate', batch_size=256, hidden_dims=(64, 64),
             eval_episode_length=100, progress=False)
 
 
-ZOO = {'gcbc': (4000, 0.04), 'gciql': (2000, 0.12), 'pi-gciql': (4000, 0.08), 'crl': (1000, 0.06)}
-"""The other agents of the tiny maze's learning test: (updates, least success of seed 0)."""
+ZOO = {'gcbc': (4000, 0.06), 'gciql': (3000, 0.2), 'pi-gciql': (4000, 0.1), 'crl': (1000, 0.08)}
+"""The other agents of the tiny maze's learning test: (updates, least success of seed 0). Measured
+at those updates: GCBC 16%, GCIQL 74%, Pi-GCIQL 22%, CRL 16% (OGBench's weakest agent, GCBC,
+solves 9% of pointmaze-medium after 1M updates); untrained, each 0%."""
 ZOO_NETS = dict(hidden_dims=(64, 64), batch_size=256)
 
 
@@ -90,7 +92,6 @@ def test_tiny_maze_learns_in_one_program(tiny_dataset_dir):
     assert (before[:2] <= 0.2).all() and (success[-1] >= before[:2] + 0.6).all(), (before, success)
     per_task = np.asarray(evals['per_task'])[-1]  # [seeds, tasks]: every task is learnt
     assert (per_task >= 0.5).all(), per_task
-    print('ZOO before', before, 'after', after, after_tasks)
     for i, (name, (_, least)) in enumerate(ZOO.items(), 2):
         assert before[i] == 0 and after[i] >= least, (name, before[i], after[i])
     assert np.isfinite(np.asarray(metrics['value/loss'])).all()
@@ -136,7 +137,7 @@ def cheap_eval(monkeypatch):
     trainer._cached_trainer.cache_clear()
 
 
-@pytest.mark.parametrize('agent', ['gcivl', 'pi-gciql'])
+@pytest.mark.parametrize('agent', ['gcivl', 'gciql'])
 def test_vmapped_seeds_equal_separate_runs(small_cfg, tiny_dataset_dir, agent):
     small_cfg = dataclasses.replace(small_cfg, agent=agent)
     ds = data.load_dataset(os.path.join(tiny_dataset_dir, 'pointmaze-tiny-navigate-v0.npz'))
@@ -149,7 +150,7 @@ def test_vmapped_seeds_equal_separate_runs(small_cfg, tiny_dataset_dir, agent):
         np.testing.assert_allclose(np.asarray(a)[1], np.asarray(b)[0], rtol=2e-4, atol=2e-5)
 
 
-@pytest.mark.parametrize('agent', ['gcivl', 'gcbc', 'gciql', 'pi-gciql', 'crl'])
+@pytest.mark.parametrize('agent', ['gcivl', 'gcbc', 'gciql', 'crl'])  # pi-gciql: gciql's pytree
 def test_resume_gives_the_same_numbers(small_cfg, agent, cheap_eval, tmp_path, monkeypatch):
     """train.py's path (runner.train_run), interrupted after its first checkpoint and resumed,
     gives an uninterrupted run's numbers and files; eval.py's path restores the checkpoint."""

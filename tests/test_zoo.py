@@ -141,29 +141,33 @@ def test_gcbc_loss_is_the_log_likelihood_of_the_data_actions():
     assert float(loss_fn(agent, {**batch, 'actor_goals': -batch['actor_goals']})) != base
 
 
-@pytest.mark.parametrize('v_const', [-2.0, 0.0], ids=['q_above_v', 'q_below_v'])
-def test_gciql_losses_with_hand_set_networks(v_const):
-    """V = v_const, Q = (-1.5, -0.5) online, (-1, -3) target, actor mean (1.7, -0.2):
-    V's expectile regression to min_h Q_target (weight 0.9 where Q > V, 0.1 where below),
-    Q's squared error to r + 0.99 m V(s') summed over heads, the DDPG+BC actor at the
-    actor's clipped mode."""
+def test_gciql_losses_with_hand_set_networks():
+    """V = v (-2, below the target Q; 0, above it), Q = (-1.5, -0.5) online, (-1, -3) target,
+    actor mean (1.7, -0.2): V's expectile regression to min_h Q_target (weight 0.9 where Q > V,
+    0.1 where below), Q's squared error to r + 0.99 m V(s') summed over heads, the DDPG+BC
+    actor at the actor's clipped mode."""
     agent = create('gciql', alpha=0.3)
-    p = agent.params
-    params = {'value': constant_heads(p['value'], [v_const]), 'critic': constant_heads(p['critic'], [-1.5, -0.5]),
-              'target_critic': constant_heads(p['target_critic'], [-1.0, -3.0]),
-              'actor': constant_actor(p['actor'], [1.7, -0.2])}
-    agent = agent.replace(params=params)
     batch = make_batch(jax.random.PRNGKey(2))
-    (v_loss, _), (c_loss, _), (a_loss, a_info) = jax.jit(
-        lambda a, b: (a.value_loss(b, a.params), a.critic_loss(b, a.params), a.actor_loss(b, a.params)))(agent, batch)
-    np.testing.assert_allclose(v_loss, np_expectile(np.float32(-3.0 - v_const), 0.9), rtol=1e-5)
+
+    @jax.jit
+    def losses(agent, v_const):
+        p = agent.params
+        params = {'value': constant_heads(p['value'], v_const[None]), 'critic': constant_heads(p['critic'], [-1.5, -0.5]),
+                  'target_critic': constant_heads(p['target_critic'], [-1.0, -3.0]),
+                  'actor': constant_actor(p['actor'], [1.7, -0.2])}
+        a = agent.replace(params=params)
+        return a.value_loss(batch, a.params)[0], a.critic_loss(batch, a.params)[0], a.actor_loss(batch, a.params)
+
     r, m = np.asarray(batch['rewards']), np.asarray(batch['masks'])
-    target = r + 0.99 * m * v_const
-    np.testing.assert_allclose(c_loss, np.mean((-1.5 - target) ** 2) + np.mean((-0.5 - target) ** 2), rtol=1e-5)
-    # Q = min(-1.5, -0.5) everywhere: q_loss = 1.5 / 1.5; behaviour cloning at the unclipped mean
     bc = -0.3 * np.mean(np_log_normal(np.asarray(batch['actions']), np.array([1.7, -0.2])))
-    np.testing.assert_allclose(a_info['q_loss'], 1.0, rtol=1e-5)
-    np.testing.assert_allclose(a_loss, 1.0 + bc, rtol=1e-5)
+    for v_const in (-2.0, 0.0):
+        v_loss, c_loss, (a_loss, a_info) = losses(agent, jnp.float32(v_const))
+        np.testing.assert_allclose(v_loss, np_expectile(np.float32(-3.0 - v_const), 0.9), rtol=1e-5)
+        target = r + 0.99 * m * v_const
+        np.testing.assert_allclose(c_loss, np.mean((-1.5 - target) ** 2) + np.mean((-0.5 - target) ** 2), rtol=1e-5)
+        # Q = min(-1.5, -0.5) everywhere: q_loss = 1.5 / 1.5; behaviour cloning at the unclipped mean
+        np.testing.assert_allclose(a_info['q_loss'], 1.0, rtol=1e-5)
+        np.testing.assert_allclose(a_loss, 1.0 + bc, rtol=1e-5)
 
 
 def test_ddpgbc_actors_read_the_critic_at_their_clipped_mode_and_train_only_the_actor():
@@ -223,6 +227,28 @@ def test_update_decreases_its_loss_on_a_fixed_batch(name):
     if name.endswith('gciql'):
         jax.tree.map(lambda o, t, n: np.testing.assert_allclose(n, t + 0.005 * (o - t), rtol=1e-6, atol=1e-8),
                      cur['critic'], cur['target_critic'], nxt['target_critic'])
+
+
+def test_gciql_frozen_passes_as_fused_kernels():
+    """GCIQL's passes without gradient, the target Q on concat(s, g, a) (two heads) and
+    V(s', g) (one head), run as the fused kernels (here in Pallas' interpreter) give XLA's
+    values. (On one GPU in bfloat16, frozen_kernel='auto' picks the kernels.)"""
+    from mjx_gcrl.agents import fused
+    agent = create('gciql', key=8)
+    b = make_batch(jax.random.PRNGKey(9))
+    ga = jnp.concatenate([b['value_goals'], b['actions']], -1)
+
+    @jax.jit
+    def both(agent):
+        out = {}
+        for mode in ('xla', 'interpret'):
+            out[mode] = (fused.FrozenValue(agent.nets.critic, mode)(agent.params['target_critic'], b['observations'], ga),
+                         fused.FrozenValue(agent.nets.value, mode)(agent.params['value'], b['next_observations'],
+                                                                   b['value_goals']))
+        return out
+    out = jax.device_get(both(agent))
+    assert out['xla'][0].shape == (2, B) and out['xla'][1].shape == (1, B)
+    jax.tree.map(lambda a, c: np.testing.assert_allclose(a, c, rtol=1e-5, atol=1e-6), out['xla'], out['interpret'])
 
 
 # ----------------------------------------------------------------------------------------
