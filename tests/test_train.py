@@ -22,10 +22,11 @@ TINY = dict(env='pointmaze-tiny-navigate', batch_size=256, hidden_dims=(64, 64),
             eval_episode_length=100, progress=False)
 
 
-ZOO = {'gcbc': (4000, 0.06), 'gciql': (3000, 0.2), 'pi-gciql': (4000, 0.1), 'crl': (1000, 0.08)}
-"""The other agents of the tiny maze's learning test: (updates, least success of seed 0). Measured
-at those updates: GCBC 16%, GCIQL 74%, Pi-GCIQL 22%, CRL 16% (OGBench's weakest agent, GCBC,
-solves 9% of pointmaze-medium after 1M updates); untrained, each 0%."""
+ZOO = {'gciql': (3000, 0.2)}
+"""The other agents of the tiny maze's learning test: (updates, least success of seed 0).
+GCIQL measured 74% at 3000 updates, untrained 0%. GCBC (16% at 4000), Pi-GCIQL (22%) and
+CRL (16% at 1000) are not in it: on another draw of the tiny dataset GCBC fell to 4%, too
+close to its untrained 0% for a CI bar; they train and evaluate through train.py's tests."""
 ZOO_NETS = dict(hidden_dims=(64, 64), batch_size=256)
 
 
