@@ -20,7 +20,8 @@ class TrainConfig:
     env: str = 'pointmaze-medium-navigate'
     """Dataset name (a card in datasets/, e.g. pointmaze-large-stitch); it also names the env."""
     agent: str = 'pi-hiql'
-    """Agent: hiql, pi-hiql, gcivl or pi-gcivl (pi- = Eikonal regulariser, constant speed, weight 1)."""
+    """Agent: hiql, pi-hiql, gcivl, pi-gcivl, qrl, pi-qrl or pi-hiqrl (pi- = Eikonal regulariser, constant
+    speed, weight 1)."""
     seeds: int = 1
     """Number of seeds trained together in one program (vmapped)."""
     seed: int = 0
@@ -51,6 +52,8 @@ class TrainConfig:
     """Continue the run in this directory from its last checkpoint (flags but devices/distributed/progress ignored)."""
     hidden_dims: Optional[tuple[int, ...]] = None
     """Override every MLP's hidden sizes (OGBench: 512 512 512); for small tests."""
+    latent_dim: Optional[int] = None
+    """Override the quasimetric's latent size (qrl, pi-qrl, pi-hiqrl; OGBench: 512); for small tests."""
     eikonal_weight: Optional[float] = None
     """Override the Eikonal weight (pi- agents: 1.0)."""
     eikonal_speed: Optional[Literal['constant', 'linear', 'exponential']] = None
@@ -162,18 +165,26 @@ def chunk_steps(cfg: TrainConfig) -> int:
     return min(cfg.log_interval, cfg.eval_interval, cfg.train_steps)
 
 
+QRL_ALPHAS = {('point', None): 0.0003, ('ant', None): 0.003, ('ant', 'explore'): 0.001, ('humanoid', None): 0.001}
+"""QRL's DDPG+BC alpha per (body, dataset kind) (None: any other kind), OGBench's hyper-parameters."""
+
+
 def presets(cfg: TrainConfig):
     """OGBench's per-dataset flags -> (agent config, sampler config). The only place derived
     hyper-parameters are computed."""
     body, maze, kind = parse_env_name(cfg.env)
-    is_hiql = cfg.agent.endswith('hiql')
+    is_hiql = cfg.agent.endswith(('hiql', 'hiqrl'))
     discount = cfg.discount or (0.995 if maze == 'giant' or body == 'humanoid' else 0.99)
     over: dict = dict(discount=discount, dtype=cfg.dtype, fold_norm=cfg.fold_norm,
                       frozen_kernel=resolve_frozen_kernel(cfg))
     if cfg.hidden_dims is not None:
         over.update(actor_hidden_dims=tuple(cfg.hidden_dims), value_hidden_dims=tuple(cfg.hidden_dims))
+    if cfg.latent_dim is not None:
+        over.update(latent_dim=cfg.latent_dim)
     if kind == 'explore' and is_hiql:
         over.update(low_alpha=10.0, high_alpha=10.0)
+    if cfg.agent == 'qrl' and (body, None) in QRL_ALPHAS:
+        over.update(alpha=QRL_ALPHAS.get((body, kind), QRL_ALPHAS[body, None]))
     acfg = agents.agent_config(cfg.agent, **over)
     eik = acfg.eikonal
     changes = {k: v for k, v in dict(weight=cfg.eikonal_weight, speed=cfg.eikonal_speed,
@@ -182,6 +193,8 @@ def presets(cfg: TrainConfig):
     if changes:
         acfg = dataclasses.replace(acfg, eikonal=dataclasses.replace(eik, **changes))
     samp = dict(discount=discount, subgoal_steps=100 if body == 'humanoid' else 25)
+    if cfg.agent in ('qrl', 'pi-qrl'):  # QRL's value goals are random dataset states
+        samp.update(value_p_curgoal=0.0, value_p_trajgoal=0.0, value_p_randomgoal=1.0)
     if kind == 'stitch':
         samp.update(actor_p_trajgoal=0.5, actor_p_randomgoal=0.5)
     elif kind == 'explore':

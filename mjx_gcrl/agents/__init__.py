@@ -11,6 +11,8 @@ import dataclasses
 from mjx_gcrl.agents.gcivl import GCIVLAgent, GCIVLConfig
 from mjx_gcrl.agents.hiql import HIQLAgent, HIQLConfig
 from mjx_gcrl.agents.eikonal import EikonalConfig
+from mjx_gcrl.agents.pi_hiqrl import PiHiQRLAgent, PiHiQRLConfig
+from mjx_gcrl.agents.qrl import QRLAgent, QRLConfig
 
 _PI = EikonalConfig(weight=1.0, speed='constant')
 
@@ -19,6 +21,9 @@ AGENTS = {
     'pi-hiql': (HIQLAgent, HIQLConfig(eikonal=_PI)),
     'gcivl': (GCIVLAgent, GCIVLConfig()),
     'pi-gcivl': (GCIVLAgent, GCIVLConfig(eikonal=_PI)),
+    'qrl': (QRLAgent, QRLConfig()),
+    'pi-qrl': (QRLAgent, QRLConfig(eikonal=_PI, actor_loss='awr', alpha=3.0)),  # the published defaults
+    'pi-hiqrl': (PiHiQRLAgent, PiHiQRLConfig(eikonal=_PI)),
 }
 
 

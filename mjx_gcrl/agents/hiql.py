@@ -162,9 +162,17 @@ class HIQLAgent(flax.struct.PyTreeNode):
         return dict(low_v=v[:, 0], low_next_v=v[:, 1], low_rep=z[0],
                     high_v=v[:, 2], high_target_v=v[:, 3], high_target_rep=z[4])
 
+    def low_actor_weights(self, pre):
+        """The low actor's AWR weights and advantages from `actor_value_pass`'s values."""
+        return awr_weights(pre['low_v'], pre['low_next_v'], self.config.low_alpha)
+
+    def high_actor_inputs(self, observations, goals):
+        """What the high actor reads: concat(s, g)."""
+        return jnp.concatenate([observations, goals], -1)
+
     def low_actor_loss(self, batch, grad_params, pre=None):
         pre = pre if pre is not None else self.actor_value_pass(batch)
-        weights, adv = awr_weights(pre['low_v'], pre['low_next_v'], self.config.low_alpha)
+        weights, adv = self.low_actor_weights(pre)
         dist = self.nets.low_actor.apply({'params': grad_params['low_actor']},
                                          jnp.concatenate([batch['observations'], pre['low_rep']], -1))
         loss = awr_loss(weights, dist.log_prob(batch['actions']))
@@ -175,7 +183,7 @@ class HIQLAgent(flax.struct.PyTreeNode):
         weights, adv = awr_weights(pre['high_v'], pre['high_target_v'], self.config.high_alpha)
         target_rep = pre['high_target_rep']
         dist = self.nets.high_actor.apply({'params': grad_params['high_actor']},
-                                          jnp.concatenate([batch['observations'], batch['high_actor_goals']], -1))
+                                          self.high_actor_inputs(batch['observations'], batch['high_actor_goals']))
         loss = awr_loss(weights, dist.log_prob(target_rep))
         return loss, actor_info(loss, weights, adv, dist, target_rep)
 
@@ -206,7 +214,7 @@ class HIQLAgent(flax.struct.PyTreeNode):
         """Actions in [-1, 1] for one state [d] or a batch [B, d]; temperature 0 (or key None) = mode."""
         k_high, k_low = jax.random.split(key) if key is not None else (None, None)
         high = self.nets.high_actor.apply({'params': self.params['high_actor']},
-                                          jnp.concatenate([observations, goals], -1))
+                                          self.high_actor_inputs(observations, goals))
         rep = high.sample(k_high, temperature)
         rep = rep / jnp.linalg.norm(rep, axis=-1, keepdims=True) * math.sqrt(self.config.rep_dim)
         low = self.nets.low_actor.apply({'params': self.params['low_actor']},
