@@ -299,7 +299,7 @@ def test_value_learns_the_fixed_point_of_the_ivl_backup(name):
 
 
 def test_registry():
-    assert set(AGENTS) == {'hiql', 'pi-hiql', 'gcivl', 'pi-gcivl'}
+    assert {'hiql', 'pi-hiql', 'gcivl', 'pi-gcivl'} <= set(AGENTS)  # and the other agents' files
     for name in ('pi-hiql', 'pi-gcivl'):
         eik = AGENTS[name][1].eikonal
         assert eik.weight == 1.0 and eik.speed == 'constant'

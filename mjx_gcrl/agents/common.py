@@ -50,21 +50,21 @@ def awr_loss(weights, log_prob):
     return -jnp.mean(weights * log_prob)
 
 
-def ddpg_bc_loss(q, log_prob, alpha):
-    """OGBench's DDPG+BC actor loss: -mean(Q) / mean|Q| (the scale held fixed, so alpha does
-    not depend on the value's scale) - alpha * mean log pi(a_data). Returns (loss, info)."""
-    q_scale = jax.lax.stop_gradient(jnp.mean(jnp.abs(q)) + 1e-6)
-    q_loss = -jnp.mean(q) / q_scale
-    bc_loss = -alpha * jnp.mean(log_prob)
-    loss = q_loss + bc_loss
-    return loss, {'loss': loss, 'q_loss': q_loss, 'bc_loss': bc_loss, 'q_mean': q.mean(), 'q_abs_mean': q_scale,
-                  'bc_log_prob': log_prob.mean()}
-
-
 def actor_info(loss, weights, adv, dist, target):
     return {'loss': loss, 'adv_mean': adv.mean(), 'weight_mean': weights.mean(),
             'weight_clip_frac': jnp.mean(weights >= ADV_WEIGHT_CLIP),
             'bc_log_prob': dist.log_prob(target).mean(), 'mse': jnp.mean((dist.mode() - target) ** 2)}
+
+
+def ddpgbc_loss(q, log_prob, alpha):
+    """OGBench's DDPG+BC actor loss: -mean(Q) / mean|Q| - alpha * mean log pi(a_data). The
+    normaliser carries no gradient, so the Q term's scale does not depend on the values'
+    and one alpha fits a body. Returns (loss, info)."""
+    q_loss = -jnp.mean(q) / jax.lax.stop_gradient(jnp.mean(jnp.abs(q)) + 1e-6)
+    bc_loss = -alpha * jnp.mean(log_prob)
+    loss = q_loss + bc_loss
+    return loss, {'loss': loss, 'q_loss': q_loss, 'bc_loss': bc_loss, 'q_mean': jnp.mean(q),
+                  'q_abs_mean': jnp.mean(jnp.abs(q))}
 
 
 def polyak(online, target, tau):

@@ -11,7 +11,7 @@ Actors (`actor_loss`):
 - 'ddpgbc' (QRL's): a latent dynamics model z' = phi(s) + f(phi(s), a), trained so that
   (d(phi(s'), z') + d(z', phi(s'))) / 2 is small (its gradient reaches phi too), gives the
   actor a differentiable Q(s, a, g) = -d(z'(s, a), phi(g)); the loss is DDPG+BC with the
-  Q term normalised by its mean magnitude (`common.ddpg_bc_loss`).
+  Q term normalised by its mean magnitude (`common.ddpgbc_loss`).
 - 'awr': advantage-weighted regression with A = d(s, g) - d(s', g) (Pi-QRL's published default,
   alpha 3).
 
@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from mjx_gcrl.agents import eikonal, fused, quasimetric
-from mjx_gcrl.agents.common import (actor_info, apply_gradients, awr_loss, awr_weights, ddpg_bc_loss, optimizer,
+from mjx_gcrl.agents.common import (actor_info, apply_gradients, awr_loss, awr_weights, ddpgbc_loss, optimizer,
                                     prefixed, trainable)
 from mjx_gcrl.agents.eikonal import EikonalConfig, SpeedGeometry
 from mjx_gcrl.agents.networks import MLP, GCActor, check_fold_norm
@@ -178,8 +178,8 @@ class QRLAgent(flax.struct.PyTreeNode):
         z = self.nets.value.apply({'params': value}, jnp.concatenate([obs, goals]), method=IQEValue.encode)
         pred = self._step(jax.lax.stop_gradient(self.params['dynamics']), z[:n], jnp.clip(dist.mode(), -1.0, 1.0))
         q = -self.nets.value.apply({'params': value}, pred, z[n:], method=IQEValue.distance)
-        loss, info = ddpg_bc_loss(q, log_prob, self.config.alpha)
-        info['mse'] = jnp.mean((dist.mode() - batch['actions']) ** 2)
+        loss, info = ddpgbc_loss(q, log_prob, self.config.alpha)
+        info.update(bc_log_prob=jnp.mean(log_prob), mse=jnp.mean((dist.mode() - batch['actions']) ** 2))
         return loss, info
 
     def total_loss(self, batch, grad_params, key):
