@@ -55,6 +55,8 @@ class TrainConfig:
     """Continue the run in this directory from its last checkpoint (flags but devices/distributed/progress ignored)."""
     hidden_dims: Optional[tuple[int, ...]] = None
     """Override every MLP's hidden sizes (OGBench: 512 512 512); for small tests."""
+    latent_dim: Optional[int] = None
+    """Override the quasimetric's latent size (qrl, pi-qrl, pi-hiqrl; OGBench: 512); for small tests."""
     eikonal_weight: Optional[float] = None
     """Override the Eikonal weight (pi- agents: 1.0)."""
     eikonal_speed: Optional[Literal['constant', 'linear', 'exponential']] = None
@@ -174,23 +176,30 @@ DDPGBC_ALPHAS = {
 """OGBench's behaviour-cloning weight of the DDPG+BC actors per body (hyperparameters.sh),
 with the ant's explore datasets apart; pi- agents take their plain form's."""
 
+QRL_ALPHAS = {('point', None): 0.0003, ('ant', None): 0.003, ('ant', 'explore'): 0.001, ('humanoid', None): 0.001}
+"""QRL's DDPG+BC alpha per (body, dataset kind) (None: any other kind), OGBench's hyper-parameters."""
+
 
 def presets(cfg: TrainConfig):
     """OGBench's per-dataset flags -> (agent config, sampler config). The only place derived
     hyper-parameters are computed."""
     body, maze, kind = parse_env_name(cfg.env)
-    is_hiql = cfg.agent.endswith('hiql')
+    is_hiql = cfg.agent.endswith(('hiql', 'hiqrl'))
     family = cfg.agent.removeprefix('pi-')
     discount = cfg.discount or (0.995 if maze == 'giant' or body == 'humanoid' else 0.99)
     over: dict = dict(discount=discount, dtype=cfg.dtype, fold_norm=cfg.fold_norm,
                       frozen_kernel=resolve_frozen_kernel(cfg))
     if cfg.hidden_dims is not None:
         over.update(actor_hidden_dims=tuple(cfg.hidden_dims), value_hidden_dims=tuple(cfg.hidden_dims))
+    if cfg.latent_dim is not None:
+        over.update(latent_dim=cfg.latent_dim)
     if kind == 'explore' and is_hiql:
         over.update(low_alpha=10.0, high_alpha=10.0)
     if family in DDPGBC_ALPHAS:
         alphas = DDPGBC_ALPHAS[family]
         over['alpha'] = alphas.get(f'{body}_{kind}', alphas[body])
+    if cfg.agent == 'qrl' and (body, None) in QRL_ALPHAS:  # pi-qrl keeps its AWR actor's alpha
+        over.update(alpha=QRL_ALPHAS.get((body, kind), QRL_ALPHAS[body, None]))
     fields = agents.config_fields(cfg.agent)
     if cfg.frozen_kernel in ('pallas', 'interpret') and 'frozen_kernel' not in fields:
         raise ValueError(f'agent {cfg.agent!r} has no value-net pass without gradient, so frozen_kernel '
@@ -209,6 +218,8 @@ def presets(cfg: TrainConfig):
     samp = dict(discount=discount, subgoal_steps=100 if body == 'humanoid' else 25)
     if family == 'crl':  # its positives: a future state of the row's own trajectory, never the state itself
         samp.update(value_p_curgoal=0.0, value_p_trajgoal=1.0, value_p_randomgoal=0.0)
+    if cfg.agent in ('qrl', 'pi-qrl'):  # QRL's value goals are random dataset states
+        samp.update(value_p_curgoal=0.0, value_p_trajgoal=0.0, value_p_randomgoal=1.0)
     if family == 'gcbc':
         pass  # OGBench runs GCBC with trajectory goals on every dataset
     elif kind == 'stitch':

@@ -14,6 +14,8 @@ from mjx_gcrl.agents.gciql import GCIQLAgent, GCIQLConfig
 from mjx_gcrl.agents.gcivl import GCIVLAgent, GCIVLConfig
 from mjx_gcrl.agents.hiql import HIQLAgent, HIQLConfig
 from mjx_gcrl.agents.eikonal import EikonalConfig
+from mjx_gcrl.agents.pi_hiqrl import PiHiQRLAgent, PiHiQRLConfig
+from mjx_gcrl.agents.qrl import QRLAgent, QRLConfig
 
 _PI = EikonalConfig(weight=1.0, speed='constant')
 
@@ -26,6 +28,9 @@ AGENTS = {
     'gciql': (GCIQLAgent, GCIQLConfig()),
     'pi-gciql': (GCIQLAgent, GCIQLConfig(eikonal=_PI)),
     'crl': (CRLAgent, CRLConfig()),
+    'qrl': (QRLAgent, QRLConfig()),
+    'pi-qrl': (QRLAgent, QRLConfig(eikonal=_PI, actor_loss='awr', alpha=3.0)),  # the published defaults
+    'pi-hiqrl': (PiHiQRLAgent, PiHiQRLConfig(eikonal=_PI)),
 }
 
 
