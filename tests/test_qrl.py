@@ -2,6 +2,7 @@
 its quasimetric axioms, QRL's dual step, the Eikonal bound against finite differences, an
 update on a fixed batch, and all three agents trained and evaluated on the tiny maze."""
 
+import functools
 import os
 
 import flax
@@ -108,16 +109,16 @@ update = jax.jit(lambda agent, batch: agent.update(batch))
 losses = jax.jit(lambda agent, batch: agent.total_loss(batch, agent.params, None)[1])
 
 
-@pytest.fixture(scope='module')
-def small_agents():
-    """Each agent with SMALL networks (one compile of `update` per agent for the module)."""
-    return {name: jax.jit(lambda k, n=name: make_agent(n, k, OBS, ACT, agent_config(n, **SMALL)))(jax.random.PRNGKey(0))
-            for name in ('qrl', 'pi-qrl', 'pi-hiqrl')}
+@functools.lru_cache(maxsize=None)
+def small_agent(name):
+    """Agent `name` with SMALL networks, created once per process (the tests of one agent
+    then share one compile of `update`)."""
+    return jax.jit(lambda k: make_agent(name, k, OBS, ACT, agent_config(name, **SMALL)))(jax.random.PRNGKey(0))
 
 
-@pytest.fixture(scope='module')
-def qrl_agent(small_agents):
-    return small_agents['qrl']
+@pytest.fixture
+def qrl_agent():
+    return small_agent('qrl')
 
 
 def test_dual_step_raises_lambda_while_one_step_costs_more_than_one(qrl_agent):
@@ -228,12 +229,12 @@ ACTOR_TERMS = {'qrl': ['-actor/q_mean'], 'pi-qrl': ['actor/loss'], 'pi-hiqrl': [
 
 
 @pytest.mark.parametrize('name', ['qrl', 'pi-qrl', 'pi-hiqrl'])
-def test_updates_decrease_the_loss_on_a_fixed_batch(small_agents, name):
+def test_updates_decrease_the_loss_on_a_fixed_batch(name):
     """Five updates on one batch lower the total loss and the value terms; the actors' losses,
     read with the value nets of before (which the actors' targets come from), fall too (for
     QRL's DDPG+BC actor its loss is 1 + the BC term whatever Q is: its Q rises). Every
     trained parameter moves."""
-    agent, batch = small_agents[name], make_batch(jax.random.PRNGKey(6))
+    agent, batch = small_agent(name), make_batch(jax.random.PRNGKey(6))
     after = agent
     for _ in range(5):
         after = update(after, batch)[0]
@@ -392,18 +393,19 @@ def tiny_success(tiny_runs):
             for i, name in enumerate(NAMES)}
 
 
-@pytest.mark.parametrize('name', NAMES)
-def test_tiny_maze_trains_resumes_and_learns(tiny_runs, tiny_success, name):
-    """The resumed run ends where an uninterrupted one does; then the thresholds (`LEAST`),
-    against 0 for the same agent untrained on the same 50 episodes. The tasks need 2-4 cells
-    of travel around the pillar in 100 steps; an untrained actor's mean is near 0 (its output
-    layer starts at 1e-2 scale), so it stays put and solves none (checked). In our runs at
-    1200 updates seed 0 reached 72% (qrl), 48% (pi-qrl, whose AWR actor learns slowest) and
-    64% (pi-hiqrl), so each threshold sits near half of that: an agent whose value or actor
-    does not learn stays at 0."""
-    r, ok = tiny_runs[name], tiny_success[name]
-    assert r['step'] == r['summary']['step'] == STEPS
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6),
-                 jax.device_get(r['again']), jax.device_get(r['final']))
-    assert np.isfinite(r['metrics']['total_loss']).all()
-    assert ok['untrained'] == 0 and ok['trained'] >= LEAST[name], ok
+def test_tiny_maze_trains_resumes_and_learns(tiny_runs, tiny_success):
+    """For each agent: the resumed run ends where an uninterrupted one does; then the
+    thresholds (`LEAST`), against 0 for the same agent untrained on the same 50 episodes. The
+    tasks need 2-4 cells of travel around the pillar in 100 steps; an untrained actor's mean
+    is near 0 (its output layer starts at 1e-2 scale), so it stays put and solves none
+    (checked). In our runs at 1200 updates seed 0 reached 72% (qrl), 48% (pi-qrl, whose AWR
+    actor learns slowest) and 64% (pi-hiqrl), so each threshold sits near half of that: an
+    agent whose value or actor does not learn stays at 0. (One test, not one per agent: under
+    pytest-xdist a module fixture runs once per worker that needs it.)"""
+    for name in NAMES:
+        r, ok = tiny_runs[name], tiny_success[name]
+        assert r['step'] == r['summary']['step'] == STEPS, name
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, err_msg=name),
+                     jax.device_get(r['again']), jax.device_get(r['final']))
+        assert np.isfinite(r['metrics']['total_loss']).all(), name
+        assert ok['untrained'] == 0 and ok['trained'] >= LEAST[name], (name, ok)
