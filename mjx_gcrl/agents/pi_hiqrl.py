@@ -1,6 +1,6 @@
 """Pi-HiQRL (Eik-HiQRL): HIQL's hierarchy with a quasimetric value for the high level.
 
-Two value functions, as the published code (repository Pi-HiQRL, `agents/pi_hiqrl.py`):
+Two value functions, as the authors' published code computes them:
 - the low value is Pi-HIQL's: V(s, phi([s; g])) with two heads, the IVL loss with target
   heads, the Eikonal term on both heads (`HIQLAgent`'s value loss, unchanged); the low actor
   pi(a | s, phi([s; w])) and phi are HIQL's;

@@ -58,7 +58,7 @@ def iqe(x, y, dim_per_component: int, mix):
 
 
 class IQEValue(nn.Module):
-    """d(s, g) = IQE(phi(s), phi(g)): phi an MLP to `latent_dim` (OGBench's GCIQEValue).
+    """d(s, g) = IQE(phi(s), phi(g)): phi an MLP to `latent_dim`, as OGBench's QRL.
 
     `__call__(s, g)` returns d [...]; `encode(x)` returns phi(x) and `distance(zs, zg)` the
     IQE of two latents, for the dynamics model of QRL's DDPG+BC actor. The mixing scalar is
