@@ -15,8 +15,10 @@ seeds whose job fits the budget alone. An agent's later jobs of the same size in
 reuse its compiled programs. --done DIR skips the jobs whose
 summary is already under DIR (results/), so a later call goes on where the last one ended.
 --time-budget-s starts a job only if its estimate (ESTIMATE: measured H100 rates) fits what
-is left; the jobs that do not fit are listed in the table as left for a later call. A job's seeds
-split over the visible GPUs (TrainConfig.devices 0), and the estimate divides them likewise.
+is left; the jobs that do not fit are listed in the table as left for a later call. Once a job
+has finished, later estimates are scaled by the largest ratio of measured to estimated time of
+this call's jobs, so a faster device (an H200) fits more jobs and a slower one fewer. A job's
+seeds split over the visible GPUs (TrainConfig.devices 0), and the estimate divides them likewise.
 """
 
 from __future__ import annotations
@@ -168,6 +170,7 @@ def main(argv=None, log=print):
     done = done_jobs(a.done, base)
     out = os.environ.get('OUT')
     t_start, collected, compiled, rows = time.perf_counter(), set(), set(), []
+    ratios = []  # measured / estimated seconds of this call's finished jobs
 
     def write_table():
         table(f'protocol {a.protocol}: {a.train_steps:,} updates, evaluation every {a.eval_interval:,} '
@@ -185,7 +188,8 @@ def main(argv=None, log=print):
         if is_done(job, done):
             rows.append([job.dataset, job.agent, seeds_txt, '', '', '', '', '', '', f'done before (in {a.done})'])
             continue
-        est = estimate_s(job, cfg, have_data, programs in compiled, sharding.mesh_size(cfg.devices, job.seeds))
+        est_h100 = estimate_s(job, cfg, have_data, programs in compiled, sharding.mesh_size(cfg.devices, job.seeds))
+        est = est_h100 * (max(ratios) if ratios else 1.0)
         left = None if a.time_budget_s is None else a.time_budget_s - (time.perf_counter() - t_start)
         if left is not None and est > left:
             rows.append([job.dataset, job.agent, seeds_txt, '', '', '', '', '', '',
@@ -194,8 +198,10 @@ def main(argv=None, log=print):
             continue
         if os.path.isdir(cfg.run_dir):
             shutil.rmtree(cfg.run_dir)  # a run cut off by an earlier call's limit: start it again
-        log(f'{job.name}: starting' + ('' if left is None else f' (estimate {est:.0f} s on one H100, {left:.0f} s left)'))
+        log(f'{job.name}: starting' + ('' if left is None else f' (estimate {est:.0f} s, {left:.0f} s left)'))
+        t_job = time.perf_counter()
         train_run(cfg, log=lambda msg, n=job.name: log(f'{n}: {msg}'), source='bench/protocol.py')
+        ratios.append((time.perf_counter() - t_job) / est_h100)
         collected.add(job.dataset)
         compiled.add(programs)
         summary = ledger.load_summary(os.path.join(cfg.run_dir, ledger.SUMMARY_FILE))
