@@ -56,8 +56,9 @@ def evaluation_states(states):
     The policy reads only the parameters and the (static) networks, so the optimiser state
     is dropped and the first agent's static fields stand for all."""
     first = next(iter(states.values())).agent
-    same = all(type(s.agent) is type(first) and s.agent.nets == first.nets
-               and s.agent.config.rep_dim == first.config.rep_dim for s in states.values())
+    rep_dim = lambda a: getattr(a.config, 'rep_dim', None)  # noqa: E731  (HIQL's; other agents have none)
+    same = all(type(s.agent) is type(first) and s.agent.nets == first.nets and rep_dim(s.agent) == rep_dim(first)
+               for s in states.values())
     if not same:
         return None
     trees = [s.replace(agent=s.agent.replace(opt_state=None, config=first.config, nets=first.nets))

@@ -204,6 +204,10 @@ def presets(cfg: TrainConfig):
     if cfg.frozen_kernel in ('pallas', 'interpret') and 'frozen_kernel' not in fields:
         raise ValueError(f'agent {cfg.agent!r} has no value-net pass without gradient, so frozen_kernel '
                          f'{cfg.frozen_kernel!r} has nothing to run; pass --frozen-kernel auto or xla')
+    if cfg.latent_dim is not None and 'latent_dim' not in fields:
+        with_latent = sorted(a for a in agents.AGENTS if 'latent_dim' in agents.config_fields(a))
+        raise ValueError(f'agent {cfg.agent!r} has no latent space, so --latent-dim does not apply; '
+                         f'agents with one: {", ".join(with_latent)}')
     # Agents without a value net, a discount or frozen passes (GCBC, CRL) take what they have.
     acfg = agents.agent_config(cfg.agent, **{k: v for k, v in over.items() if k in fields})
     changes = {k: v for k, v in dict(weight=cfg.eikonal_weight, speed=cfg.eikonal_speed,

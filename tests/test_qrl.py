@@ -292,7 +292,7 @@ def test_train_py_takes_the_agents_with_their_presets(monkeypatch):
     assert (smp.value_p_curgoal, smp.value_p_trajgoal, smp.value_p_randomgoal) == (0.2, 0.5, 0.3)
     a, _ = presets('pointmaze-tiny-navigate', 'pi-hiqrl', eikonal_weight=0.0, latent_dim=24)
     assert not a.eikonal.enabled and a.latent_dim == 24
-    with pytest.raises(ValueError, match='HIQLConfig has no field.*latent_dim'):
+    with pytest.raises(ValueError, match="agent 'hiql' has no latent space.*crl, pi-hiqrl, pi-qrl, qrl"):
         presets('pointmaze-tiny-navigate', 'hiql', latent_dim=24)
     with pytest.raises(ValueError, match='unknown agent .*pi-hiqrl, pi-qrl, qrl'):
         config.check(TrainConfig(agent='iqe'))
