@@ -144,6 +144,7 @@ def main(argv=None):
     args = p.parse_args(argv)
 
     from mjx_gcrl.collect import file_stem, write_dataset
+    from mjx_gcrl.datafiles import atomic_write
     dataset = os.path.join(args.dataset_dir, file_stem(args.env) + '.npz')
     if not os.path.isfile(dataset):
         print(f'{dataset} not found: generating it with MJX', flush=True)
@@ -161,10 +162,7 @@ def main(argv=None):
         text = json.dumps(dict(config=vars(args), results=results), indent=1)
         for path in [args.out] + ([os.path.join(out, 'bench_reference.json')] if out else []):
             if path:
-                tmp = path + '.tmp'
-                with open(tmp, 'w') as f:
-                    f.write(text)
-                os.replace(tmp, path)
+                atomic_write(path, text)
 
     pool = concurrent.futures.ThreadPoolExecutor(max(1, args.jobs))
     lock = threading.Lock()

@@ -43,15 +43,6 @@ def read_manifest(directory: str | os.PathLike) -> dict | None:
         return json.load(f)
 
 
-def _write_text(path: Path, text: str) -> None:
-    tmp = path.parent / f'.{path.name}.tmp{os.getpid()}'
-    with open(tmp, 'w') as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def _diff(old: dict, new: dict, prefix: str = '') -> list[str]:
     out = []
     for k in sorted(set(old) | set(new)):
@@ -79,7 +70,7 @@ class ChunkStore:
                 f'or delete {self.dir} (or pass --fresh) to start over.')
         if old is None:
             self.dir.mkdir(parents=True, exist_ok=True)
-            _write_text(self.dir / 'manifest.json', json.dumps(manifest, indent=1))
+            datafiles.atomic_write(self.dir / 'manifest.json', json.dumps(manifest, indent=1))
 
     def npz(self, c: int) -> Path:
         return self.dir / f'chunk-{c:05d}.npz'
@@ -94,7 +85,7 @@ class ChunkStore:
         """Writes chunk c (the .npz, then its checksum); returns the checksum."""
         digest = datafiles.checksum(arrays)
         datafiles.save_npz(self.npz(c), arrays)
-        _write_text(self._sha(c), digest + '\n')
+        datafiles.atomic_write(self._sha(c), digest + '\n')
         return digest
 
     def check(self, c: int, rows: int) -> str | None:
@@ -153,9 +144,8 @@ def _link_or_copy(src: Path, dst: Path) -> None:
     try:
         os.link(src, dst)
     except OSError:
-        tmp = dst.parent / f'.{dst.name}.tmp'
-        shutil.copyfile(src, tmp)
-        os.replace(tmp, dst)
+        with open(src, 'rb') as s, datafiles.atomic_file(dst) as d:
+            shutil.copyfileobj(s, d)
 
 
 def finish_shards(store: ChunkStore, rows: tuple[int, int], chunk_rows: int, episode_rows: int,

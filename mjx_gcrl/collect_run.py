@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import shutil
 import time
 from pathlib import Path
@@ -124,15 +123,6 @@ def dataset_path(out_dir: str, name: str) -> Path | None:
     return next((x for x in (p['npz'], p['index']) if x.is_file()), None)
 
 
-def _write_json(path: Path, obj) -> None:
-    tmp = path.parent / f'.{path.name}.tmp{os.getpid()}'
-    with open(tmp, 'w') as f:
-        json.dump(obj, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def write_dataset(name: str, out_dir: str = collect.DATASETS_DIR, num_episodes: int | None = None,
                   seed: int | None = None, recipe: collect.Recipe | None = None, log=print, devices: int = 0,
                   chunk_episodes: int | None = None, output: str = 'auto', resume: bool = True,
@@ -236,7 +226,8 @@ def write_dataset(name: str, out_dir: str = collect.DATASETS_DIR, num_episodes: 
     card['timing'] = dict(setup_s=round(t_setup - t_start, 2), compile_s=round(t0 - t_setup, 2),
                           collect_s=round(t_finish - t0, 2), finish_s=round(now - t_finish, 2))
     card['seconds'] = round(now - t_start, 2)
-    _write_json(paths['card'], card)
+    with datafiles.atomic_file(paths['card'], 'w') as f:
+        json.dump(card, f, indent=1)
     store.remove()
     log(f'generated {n + n_val} episodes in {card["seconds"]:.1f} s ({card["timing"]["compile_s"]:.1f} s compiling, '
         f'{card["timing"]["collect_s"]:.1f} s collecting {len(todo)} chunk(s), {card["timing"]["finish_s"]:.1f} s '

@@ -1,5 +1,6 @@
 """OGBench dataset files on the host: validation, .npz files written atomically (and a member
-at a time), checksums, and shard indexes.
+at a time), checksums, and shard indexes; `atomic_file`, the project's one way to write a
+file atomically.
 
 File layout (OGBench's): one `.npz` per split, `NAME.npz` and `NAME-val.npz`, holding
 
@@ -148,15 +149,30 @@ def save_npz(path: str | os.PathLike, arrays: Mapping[str, np.ndarray], *,
         validate(arrays)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    # Same directory, so os.replace is a rename on one filesystem (atomic); the leading dot
-    # keeps half-written files out of `*.npz` globs.
+    # A file object, not a name: np.savez would append '.npz' to names without it.
+    with atomic_file(path) as f:
+        (np.savez_compressed if compress else np.savez)(f, **arrays)
+
+
+@contextlib.contextmanager
+def atomic_file(path: str | os.PathLike, mode: str = 'wb'):
+    """An open file (`mode` 'wb' or 'w') that becomes exactly `path` on a clean exit, so
+    readers see the old file or the new one, never a part.
+
+    It is a temp file in the same directory (os.replace is then a rename on one filesystem,
+    atomic; the leading dot keeps it out of globs such as `*.npz`), flushed and fsynced,
+    renamed onto `path`, then the directory fsynced. If the body raises, the temp file is
+    removed and any file at `path` is left as it was.
+    """
+    if mode not in ('wb', 'w'):
+        raise ValueError(f"atomic_file writes a whole file: mode 'wb' or 'w', not {mode!r}")
+    path = Path(path)
     tmp = path.parent / f'.{path.name}.{secrets.token_hex(6)}.tmp'
     # os.open applies the umask, unlike tempfile's 0600, so the final file has normal modes.
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
-        # A file object, not a name: np.savez would append '.npz' to names without it.
-        with os.fdopen(fd, 'wb') as f:
-            (np.savez_compressed if compress else np.savez)(f, **arrays)
+        with os.fdopen(fd, mode) as f:
+            yield f
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -164,6 +180,12 @@ def save_npz(path: str | os.PathLike, arrays: Mapping[str, np.ndarray], *,
         tmp.unlink(missing_ok=True)
         raise
     _fsync_dir(path.parent)
+
+
+def atomic_write(path: str | os.PathLike, content: str | bytes) -> None:
+    """Writes `content` (text or bytes) to exactly `path` with `atomic_file`."""
+    with atomic_file(path, 'w' if isinstance(content, str) else 'wb') as f:
+        f.write(content)
 
 
 def _fsync_dir(directory: Path) -> None:
@@ -278,25 +300,15 @@ def save_npz_concat(path: str | os.PathLike, parts: list[tuple[str | os.PathLike
     if not parts:
         raise ValueError(f'{path}: nothing to write (no parts)')
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f'.{path.name}.{secrets.token_hex(6)}.tmp'
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        with os.fdopen(fd, 'wb') as f:
-            with zipfile.ZipFile(f, 'w', zipfile.ZIP_STORED, allowZip64=True) as z:
-                @contextlib.contextmanager
-                def member(key, shape, dtype):
-                    with z.open(key + '.npy', 'w', force_zip64=True) as m:
-                        np.lib.format.write_array_header_2_0(m, dict(
-                            descr=np.lib.format.dtype_to_descr(dtype), fortran_order=False, shape=shape))
-                        yield m
-                digest = _stream_members(parts, member)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
+    with atomic_file(path) as f:
+        with zipfile.ZipFile(f, 'w', zipfile.ZIP_STORED, allowZip64=True) as z:
+            @contextlib.contextmanager
+            def member(key, shape, dtype):
+                with z.open(key + '.npy', 'w', force_zip64=True) as m:
+                    np.lib.format.write_array_header_2_0(m, dict(
+                        descr=np.lib.format.dtype_to_descr(dtype), fortran_order=False, shape=shape))
+                    yield m
+            digest = _stream_members(parts, member)
     return digest
 
 
@@ -308,14 +320,8 @@ def write_index(path: str | os.PathLike, index: dict) -> None:
     """Writes a shard index atomically. `index`: name, split, episodes, rows, sha256 (of the
     merged contents), shapes, and shards: [{file (relative to the index's directory),
     episodes, rows, sha256}] in row order."""
-    path = Path(path)
-    tmp = path.parent / f'.{path.name}.{secrets.token_hex(6)}.tmp'
-    with open(tmp, 'w') as f:
+    with atomic_file(path, 'w') as f:
         json.dump(dict(format=INDEX_FORMAT, **index), f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
 
 
 def read_index(path: str | os.PathLike) -> dict:

@@ -24,6 +24,7 @@ import numpy as np
 import tyro
 
 from mjx_gcrl import ledger
+from mjx_gcrl.datafiles import atomic_file
 from mjx_gcrl.ledger import LedgerError
 from mjx_gcrl.published import published_for
 
@@ -222,10 +223,9 @@ def plot_curves(rows: list[Row], path: str) -> str:
     """curves.png (curves_figure), written atomically."""
     plt = _pyplot()
     fig, _ = curves_figure(rows)
-    tmp = f'{path}.tmp{os.getpid()}.png'
-    fig.savefig(tmp, dpi=90)
+    with atomic_file(path) as f:
+        fig.savefig(f, dpi=90, format='png')
     plt.close(fig)
-    os.replace(tmp, path)
     return path
 
 

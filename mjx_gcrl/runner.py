@@ -45,14 +45,9 @@ def _writes() -> bool:
 
 
 def atomic_write(path: str, text: str) -> None:
-    if not _writes():
-        return
-    tmp = f'{path}.tmp{os.getpid()}'
-    with open(tmp, 'w') as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    """datafiles.atomic_write, on process 0 only."""
+    if _writes():
+        datafiles.atomic_write(path, text)
 
 
 def ensure_dataset(cfg: TrainConfig, log=print) -> str:

@@ -81,6 +81,22 @@ def test_failing_write_keeps_old_file(tmp_path, monkeypatch):
     assert os.listdir(tmp_path) == ['d.npz']
 
 
+def test_atomic_file_writes_or_leaves_the_old_file(tmp_path):
+    path = tmp_path / 'f.txt'
+    with datafiles.atomic_file(path, 'w') as f:
+        f.write('first\n')
+    assert path.read_text() == 'first\n'
+    datafiles.atomic_write(path, b'second\n')
+    assert path.read_bytes() == b'second\n'
+    with pytest.raises(RuntimeError, match='disk full'):
+        with datafiles.atomic_file(path) as f:
+            f.write(b'half a file')
+            f.flush()
+            raise RuntimeError('disk full')
+    assert path.read_bytes() == b'second\n'
+    assert os.listdir(tmp_path) == ['f.txt']
+
+
 def test_save_validates_by_default(tmp_path):
     bad = raw_episodes([3, 3])
     bad['terminals'][-1] = False

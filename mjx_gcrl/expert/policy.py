@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_gcrl.datafiles import atomic_file
 from mjx_gcrl.expert.direction import ACT_DIM, OBS_DIM
 from mjx_gcrl.expert.ppo import Normalizer, TanhGaussianPolicy
 
@@ -51,9 +52,8 @@ def save_expert(path: str, policy_params, norm: Normalizer, card: dict) -> None:
     arrays['obs_mean'] = np.asarray(norm.mean, np.float32)
     arrays['obs_std'] = np.asarray(norm.std, np.float32)
     arrays['card'] = np.array(json.dumps(card))
-    tmp = f'{path}.tmp{os.getpid()}.npz'
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+    with atomic_file(path) as f:
+        np.savez(f, **arrays)
 
 
 def load_expert_file(path: str | None = None):

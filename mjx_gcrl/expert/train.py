@@ -16,6 +16,7 @@ import jax
 import numpy as np
 from flax import serialization
 
+from mjx_gcrl.datafiles import atomic_write
 from mjx_gcrl.expert.direction import DirectionEnv, DirectionEnvConfig
 from mjx_gcrl.expert.policy import save_expert
 from mjx_gcrl.expert.ppo import PPO, PPOConfig
@@ -63,11 +64,7 @@ def _resume_blob(ts):
 def write_run(out: str, blob: dict, card: dict) -> None:
     """OUT/ant_expert.npz (the policy of `blob`) and OUT/ppo_state.msgpack (all of it), atomically."""
     save_expert(os.path.join(out, 'ant_expert.npz'), blob['params']['policy'], blob['norm'], card)
-    path = os.path.join(out, 'ppo_state.msgpack')
-    tmp = f'{path}.tmp{os.getpid()}'
-    with open(tmp, 'wb') as f:
-        f.write(serialization.to_bytes(blob))
-    os.replace(tmp, path)
+    atomic_write(os.path.join(out, 'ppo_state.msgpack'), serialization.to_bytes(blob))
 
 
 def log_progress(csv_path: str, row: dict, header: list | None, log=print, echo: bool = True) -> list:
