@@ -1,7 +1,9 @@
 """Orbax checkpoints of the whole train state (all seeds), restored into a template.
 
 Orbax writes each step to a temporary directory and renames it when complete, so an
-interrupted save never leaves a checkpoint that looks finished.
+interrupted save never leaves a checkpoint that looks finished. A step may carry a small
+JSON dict of host state beside the arrays (`metadata`: a shard rotation's position),
+written and renamed with them.
 """
 
 from __future__ import annotations
@@ -17,14 +19,19 @@ class Checkpoints:
     def __init__(self, directory: str, max_to_keep: int = 2):
         self.directory = os.path.abspath(directory)
         self.manager = ocp.CheckpointManager(
-            self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True))
+            self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True),
+            item_handlers=ocp.StandardCheckpointHandler())
 
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
 
-    def save(self, step: int, state) -> None:
-        self.manager.save(step, args=ocp.args.StandardSave(state))
+    def save(self, step: int, state, metadata: dict | None = None) -> None:
+        self.manager.save(step, args=ocp.args.StandardSave(state), custom_metadata=metadata)
         self.manager.wait_until_finished()
+
+    def metadata(self, step: int) -> dict:
+        """The `metadata` saved with `step` ({} if none)."""
+        return dict(self.manager.metadata(step).custom_metadata or {})
 
     def restore(self, template, step: int | None = None):
         step = self.latest_step() if step is None else step

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from typing import Literal, Optional
+from typing import Literal, Optional, Union
 
 import jax
 
@@ -45,6 +45,15 @@ class TrainConfig:
     """Where datasets live; a missing one is generated there first."""
     num_episodes: Optional[int] = None
     """Episodes to generate when the dataset is missing (default: the card's)."""
+    shard_rotation: Optional[Union[int, Literal['auto']]] = None
+    """Train on a sharded dataset (collect.py --output shards) a group of shards at a time, for
+    datasets larger than device memory: every this many updates the run moves on to the next
+    group of --shard-group shards (index order, cycling), which was copied to the device while
+    the current one trained. 'auto': 1000 (4000 for humanoid), the horizon-reduction study's
+    interval. Must be a multiple or a divisor of the updates per chunk (min(log_interval,
+    eval_interval, train_steps)). None: the whole dataset on the device."""
+    shard_group: int = 1
+    """Shards per resident group under --shard-rotation (groups are padded to the largest)."""
     run_dir: Optional[str] = None
     """Run directory; default runs/<env>-<agent>-<time>."""
     protocol: str = 'custom'
@@ -124,6 +133,7 @@ def check(cfg: TrainConfig) -> TrainConfig:
     if not 0 <= cfg.checkpoint_interval_s < float('inf'):
         raise ValueError(f'checkpoint_interval_s must be >= 0 seconds (0: only at evaluations), '
                          f'got {cfg.checkpoint_interval_s}')
+    check_rotation(cfg)
     sharding.mesh_size(cfg.devices, cfg.seeds)  # the devices exist and split the seeds evenly
     presets(cfg)  # builds and checks the agent and sampler configs
     return cfg
@@ -163,6 +173,53 @@ def resolve_frozen_kernel(cfg: TrainConfig) -> str:
 
 def chunk_steps(cfg: TrainConfig) -> int:
     return min(cfg.log_interval, cfg.eval_interval, cfg.train_steps)
+
+
+ROTATION_PRESET = dict(default=1000, humanoid=4000)
+"""--shard-rotation auto: updates per shard group (the horizon-reduction study's intervals)."""
+
+
+def rotation_updates(cfg: TrainConfig) -> int | None:
+    """Updates per shard group under --shard-rotation ('auto' resolved); None: no rotation."""
+    if cfg.shard_rotation is None:
+        return None
+    if cfg.shard_rotation == 'auto':
+        return ROTATION_PRESET.get(parse_env_name(cfg.env)[0], ROTATION_PRESET['default'])
+    return cfg.shard_rotation
+
+
+def rotation_call_steps(cfg: TrainConfig) -> int | None:
+    """Updates per compiled call under --shard-rotation: a chunk, or a shard group's updates
+    where those are fewer (a chunk is then several calls); None: no rotation."""
+    n = rotation_updates(cfg)
+    return None if n is None else min(n, chunk_steps(cfg))
+
+
+def check_rotation(cfg: TrainConfig) -> None:
+    """Refuse rotation settings the host loop cannot run (the dataset's side is checked by
+    mjx_gcrl.rotation, before anything is loaded)."""
+    if cfg.shard_rotation is None:
+        if cfg.shard_group != 1:
+            raise ValueError(f'shard_group ({cfg.shard_group}) sets the shards per group of --shard-rotation, '
+                             'which is off; pass --shard-rotation N (or auto) too')
+        return
+    n = rotation_updates(cfg)
+    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+        raise ValueError(f"shard_rotation must be a number of updates >= 1, 'auto' or None, got {cfg.shard_rotation!r}")
+    if cfg.shard_group < 1:
+        raise ValueError(f'shard_group must be >= 1 shards, got {cfg.shard_group}')
+    c = chunk_steps(cfg)
+    if n % c and c % n:
+        raise ValueError(
+            f'shard_rotation ({n} updates per shard group) and the updates per compiled chunk, min(log_interval, '
+            f'eval_interval, train_steps) = {c}, must divide one another: the run changes groups between compiled '
+            f'calls. Pass --shard-rotation {-(-n // c) * c} or {_divisor_near(c, n)}, or a --log-interval '
+            f'that divides {n}')
+
+
+def _divisor_near(c: int, n: int) -> int:
+    """The largest divisor of c up to n (a rotation interval that splits a chunk of c)."""
+    return max(d for d in range(1, min(c, n) + 1) if c % d == 0)
 
 
 def presets(cfg: TrainConfig):

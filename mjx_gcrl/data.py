@@ -6,7 +6,8 @@ Files (validation, .npz IO, checksums, shard indexes) are mjx_gcrl.datafiles'.
 `ogbench.utils.load_dataset(compact_dataset=False)` does: the last step of every episode
 has no action that leads anywhere, so it only survives as the `next_observations` of the
 step before it, and an episode of L steps gives L-1 transitions. An index of shards
-loads as the one dataset its shards make in order.
+loads as the one dataset its shards make in order; a group of its shards in rotation
+(mjx_gcrl.rotation) is a Dataset padded to a fixed size, of which `valid` rows are data.
 
 `sample` is OGBench's GCDataset/HGCDataset relabelling written with jax.random, so a whole
 training step (sampling included) can be jitted and vmapped over seeds. Indices are
@@ -42,11 +43,20 @@ class Dataset:
     """[M] float32, 1 on the last transition of each trajectory."""
     traj_end: jax.Array
     """[M] int32, index of the last transition of the trajectory holding each index."""
+    valid: jax.Array | None = None
+    """[] int32: only the first `valid` transitions are data, the rest padding (a shard group
+    of a rotation, padded to its largest group's size so one program trains every group);
+    None: all M."""
 
     @property
     def size(self) -> int:
         """M, static under jit (it is a shape)."""
         return self.observations.shape[0]
+
+    @property
+    def num(self):
+        """The transitions the sampler draws from: `valid`, or M."""
+        return self.size if self.valid is None else self.valid
 
 
 def transitions_from_arrays(arrays: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -76,14 +86,13 @@ def dataset_from_arrays(arrays: Mapping[str, np.ndarray]) -> Dataset:
     return Dataset(**{k: jnp.asarray(v) for k, v in t.items()})
 
 
-def index_transitions(path: str | os.PathLike, verify: bool = True) -> dict[str, np.ndarray]:
-    """The Dataset fields (numpy) of every shard of an index, in order, as one dataset:
-    shard k's trajectory ends are offset by the transitions before it. Host memory holds
-    the result and one shard."""
-    index = datafiles.read_index(path)
-    sizes = [s['rows'] - s['episodes'] for s in index['shards']]
+def shards_transitions(shards: list[dict], verify: bool = True) -> dict[str, np.ndarray]:
+    """The Dataset fields (numpy) of `shards` (entries of a `datafiles.read_index` index), in
+    order, as one dataset: shard k's trajectory ends are offset by the transitions before it.
+    Host memory holds the result and one shard."""
+    sizes = [s['rows'] - s['episodes'] for s in shards]
     out, at = None, 0
-    for shard, size in zip(index['shards'], sizes):
+    for shard, size in zip(shards, sizes):
         t = transitions_from_arrays(datafiles.load_shard(shard, verify))
         if out is None:
             out = {k: np.empty((sum(sizes), *v.shape[1:]), v.dtype) for k, v in t.items()}
@@ -91,6 +100,26 @@ def index_transitions(path: str | os.PathLike, verify: bool = True) -> dict[str,
         for k, v in t.items():
             out[k][at:at + size] = v
         at += size
+    return out
+
+
+def index_transitions(path: str | os.PathLike, verify: bool = True) -> dict[str, np.ndarray]:
+    """`shards_transitions` of every shard of an index: the one dataset they make."""
+    return shards_transitions(datafiles.read_index(path)['shards'], verify)
+
+
+def pad_transitions(t: dict[str, np.ndarray], size: int) -> dict[str, np.ndarray]:
+    """The Dataset fields `t` (numpy) padded to `size` transitions, with `valid` set: each
+    padding row is a zero one-transition trajectory of its own, which the sampler never
+    draws (its indices and random goals lie below `valid`, trajectory goals in their
+    own trajectory)."""
+    n = len(t['terminals'])
+    if n > size:
+        raise ValueError(f'cannot pad {n} transitions to {size}')
+    out = {k: np.concatenate([v, np.zeros((size - n, *v.shape[1:]), v.dtype)]) for k, v in t.items()}
+    out['terminals'][n:] = 1.0
+    out['traj_end'][n:] = np.arange(n, size, dtype=np.int32)
+    out['valid'] = np.int32(n)
     return out
 
 
@@ -122,22 +151,29 @@ def max_transitions(obs_dim: int, act_dim: int, device_bytes: int) -> int:
     return min(int(DATASET_DEVICE_FRACTION * device_bytes) // bytes_per_transition(obs_dim, act_dim), 2 ** 31 - 1)
 
 
+ROTATION_HINT = ('or train on its shards in rotation, a group on the device at a time (collect.py --output shards, '
+                 'train.py --shard-rotation auto; README, "Datasets at scale")')
+
+
 def check_fits_device(transitions: int, obs_dim: int, act_dim: int, device_bytes: int | None,
-                      what: str = 'the dataset') -> None:
-    """Raises DatasetError if `transitions` of these dims do not fit `max_transitions`."""
-    need = transitions * bytes_per_transition(obs_dim, act_dim)
+                      what: str = 'the dataset', copies: int = 1, remedy: str | None = None) -> None:
+    """Raises DatasetError if `copies` x `transitions` of these dims do not fit
+    `max_transitions` (a rotation holds two shard groups), or `transitions` exceed int32
+    indices. `remedy` replaces the advice at the end of the message."""
+    per = bytes_per_transition(obs_dim, act_dim)
+    remedy = remedy or f'Collect fewer episodes (--num-episodes), use a device with more memory, {ROTATION_HINT}.'
     if transitions > 2 ** 31 - 1:
         raise DatasetError(f'{what} has {transitions:,} transitions; the sampler\'s int32 indices address '
-                           f'at most {2 ** 31 - 1:,}. Collect fewer episodes (--num-episodes).')
-    if device_bytes is None or transitions <= max_transitions(obs_dim, act_dim, device_bytes):
+                           f'at most {2 ** 31 - 1:,}. {remedy}')
+    if device_bytes is None or copies * transitions <= max_transitions(obs_dim, act_dim, device_bytes):
         return
+    held = f'{transitions:,} transitions' if copies == 1 else f'{copies} x {transitions:,} transitions'
     raise DatasetError(
-        f'{what} does not fit on the device: {transitions:,} transitions x '
-        f'{bytes_per_transition(obs_dim, act_dim)} B ({obs_dim}-d observations, {act_dim}-d actions, float32) '
-        f'= {need / 2 ** 30:.2f} GiB on every device, over the {DATASET_DEVICE_FRACTION:.0%} of its '
-        f'{device_bytes / 2 ** 30:.2f} GiB that a dataset may take; at most '
-        f'{max_transitions(obs_dim, act_dim, device_bytes):,} transitions fit (training keeps the whole '
-        'dataset on every device). Collect fewer episodes (--num-episodes), or use a device with more memory.')
+        f'{what} does not fit on the device: {held} x {per} B ({obs_dim}-d observations, {act_dim}-d actions, '
+        f'float32) = {copies * transitions * per / 2 ** 30:.2f} GiB on every device, over the '
+        f'{DATASET_DEVICE_FRACTION:.0%} of its {device_bytes / 2 ** 30:.2f} GiB that a dataset may take; at most '
+        f'{max_transitions(obs_dim, act_dim, device_bytes):,} transitions fit (training keeps '
+        f'{"the whole dataset" if copies == 1 else f"{copies} shard groups"} on every device). {remedy}')
 
 
 # ----------------------------------------------------------------------------------------
@@ -254,7 +290,7 @@ def sample_idxs(key: jax.Array, dataset: Dataset, batch_size: int,
     Keys: idxs, value_goals, actor_goals, low_actor_goals, high_actor_goals, high_actor_targets.
     """
     cfg.check()
-    num = dataset.size
+    num = dataset.num  # a padded shard group's padding is never drawn
     k_idx, k_value, k_actor, k_high, k_high_rand, k_pick = jax.random.split(key, 6)
     idxs = jax.random.randint(k_idx, (batch_size,), 0, num)
     final = dataset.traj_end[idxs]

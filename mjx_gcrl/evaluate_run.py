@@ -10,7 +10,7 @@ import os
 import jax
 import numpy as np
 
-from mjx_gcrl import config, data, plots, sharding
+from mjx_gcrl import config, data, plots, rotation, sharding
 from mjx_gcrl.checkpoint import Checkpoints
 from mjx_gcrl.runner import atomic_write, ensure_dataset, summarize
 from mjx_gcrl.trainer import eval_keys, seed_keys, trainer_for
@@ -24,7 +24,11 @@ def restore_run(run_dir: str, eval_episodes: int | None = None, step: int | None
         cfg = config.from_json(f.read(), path)
     if eval_episodes is not None:
         cfg = dataclasses.replace(cfg, eval_episodes=eval_episodes)
-    ds = data.load_dataset(ensure_dataset(cfg))
+    path = ensure_dataset(cfg)
+    if cfg.shard_rotation is None:
+        ds = data.load_dataset(path)
+    else:  # a dataset in rotation may not fit the device: one group gives the template
+        ds = data.Dataset(**rotation.make_plan(path, cfg).host_group(0))
     tr = trainer_for(cfg, int(ds.observations.shape[-1]), int(ds.actions.shape[-1]))
     # Placed as train_run places them, so the Trainer's compiled init and evaluate are reused
     # (unplaced keys would be a new input type: a second trace of the whole evaluation).

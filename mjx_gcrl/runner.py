@@ -11,6 +11,8 @@ from a scheduler) takes effect within a fraction of a second, even while the dev
 busy: the loop polls the chunk in flight instead of blocking on it. The state after the
 last completed chunk is then checkpointed (if the last checkpoint is older), so
 `train.py --resume` continues from there, with the same numbers as an uninterrupted run.
+Under --shard-rotation the dataset's shard groups take turns on the device
+(mjx_gcrl.rotation) and each checkpoint records the rotation's position.
 With several hosts (train.py --distributed) every process runs this loop on its share of
 the devices and process 0 alone writes the files (checkpoints are written by all, via orbax).
 """
@@ -26,7 +28,7 @@ import time
 import jax
 import numpy as np
 
-from mjx_gcrl import collect, collect_run, config, data, datafiles, ledger, sharding
+from mjx_gcrl import collect, collect_run, config, data, datafiles, ledger, rotation, sharding
 from mjx_gcrl.checkpoint import Checkpoints
 from mjx_gcrl.config import TrainConfig
 from mjx_gcrl.interrupts import sigterm_interrupts, wait_ready
@@ -65,16 +67,23 @@ def ensure_dataset(cfg: TrainConfig, log=print) -> str:
             raise FileNotFoundError(f'{path} not found; with several hosts generate it first (python collect.py '
                                     f'--dataset {cfg.env} --out-dir {cfg.dataset_dir}) where every host can read it')
         log(f'{path} not found: generating it with MJX (collect.py --dataset {cfg.env})')
-        collect_run.write_dataset(cfg.env, cfg.dataset_dir, num_episodes=cfg.num_episodes, log=log, devices=cfg.devices)
+        collect_run.write_dataset(cfg.env, cfg.dataset_dir, num_episodes=cfg.num_episodes, log=log, devices=cfg.devices,
+                                  output='auto' if cfg.shard_rotation is None else 'shards')
         path = collect_run.dataset_path(cfg.dataset_dir, cfg.env)
     return str(path)
 
 
-def check_dataset_fits(path: str, log=print) -> dict:
+def check_dataset_fits(path: str, log=print, plan: rotation.Plan | None = None) -> dict:
     """Refuses (DatasetError, with the figures) a dataset whose transitions do not fit every
-    device's memory (data.max_transitions), before anything is loaded or compiled."""
+    device's memory (data.max_transitions), before anything is loaded or compiled; under a
+    rotation `plan`, the groups it holds on the device at a time."""
     size = datafiles.dataset_size(path)
     device_bytes = sharding.device_memory()
+    if plan is not None:
+        plan.check_fits(device_bytes)
+        log(f'{path}: {size["transitions"]:,} transitions in rotation, {plan.describe()} (of '
+            f'{device_bytes / 2 ** 30:.1f} GiB)')
+        return size
     data.check_fits_device(size['transitions'], size['obs_dim'], size['act_dim'], device_bytes, path)
     per = data.bytes_per_transition(size['obs_dim'], size['act_dim'])
     log(f'{path}: {size["transitions"]:,} transitions x {per} B = {size["transitions"] * per / 2 ** 30:.2f} GiB '
@@ -173,22 +182,37 @@ def train_run(cfg: TrainConfig, log=print, source: str = 'train.py') -> dict:
     cfg = dataclasses.replace(cfg, run_dir=run_dir)
 
     path = ensure_dataset(cfg, log)
-    check_dataset_fits(path, log)
-    ds = data.load_dataset(path)
-    tr = trainer_for(cfg, int(ds.observations.shape[-1]), int(ds.actions.shape[-1]))
+    plan = None if cfg.shard_rotation is None else rotation.make_plan(path, cfg)  # refuses a single .npz
+    size = check_dataset_fits(path, log, plan)
+    ds = None if plan else data.load_dataset(path)
+    tr = trainer_for(cfg, size['obs_dim'], size['act_dim'])
     if not resuming:
         atomic_write(os.path.join(run_dir, 'config.json'), json.dumps(dict(
             train=json.loads(config.to_json(cfg)), agent=json.loads(config.to_json(tr.agent_cfg)),
             sampler=json.loads(config.to_json(tr.sampler_cfg))), indent=1))
-    keys, ds = tr.place(seed_keys(cfg), ds)
     log(f'{cfg.seeds} seed(s) on {tr.mesh.size} of {jax.device_count()} device(s) ({jax.devices()[0].device_kind}, '
         f'{jax.process_count()} process(es))')
-    states = tr.init(keys, tr.geometry(ds))
     ckpt = Checkpoints(os.path.join(run_dir, 'checkpoints'))
-    step = 0
-    if resuming and ckpt.latest_step() is not None:
-        states, step = ckpt.restore(states)
-        log(f'resumed {run_dir} at step {step}')
+    latest = ckpt.latest_step() if resuming else None
+    step, pos, rot = 0, None, None
+    if plan is None:
+        keys, ds = tr.place(seed_keys(cfg), ds)
+    else:  # the first group (the checkpoint's) is read and copied while the agents are built
+        pos = plan.position(0) if latest is None else plan.resume(ckpt.metadata(latest), latest)
+        keys = sharding.put_spread(seed_keys(cfg), tr.mesh)
+        rot = rotation.ShardRotation(plan, tr, cfg.train_steps, latest or 0, pos, log)
+    try:
+        geometry = tr.geometry(ds) if rot is None else rot.geometry(template=latest is not None)
+        states = tr.init(keys, geometry)
+        if latest is not None:
+            states, step = ckpt.restore(states, latest)
+            log(f'resumed {run_dir} at step {step}')
+    except BaseException:
+        rot and rot.close()
+        raise
+
+    def save(step, states, pos):
+        ckpt.save(step, states, **({} if plan is None else dict(metadata=plan.metadata(pos))))
     for name in ('metrics.csv', 'eval.csv'):
         _truncate_csv(os.path.join(run_dir, name), step)
 
@@ -198,14 +222,17 @@ def train_run(cfg: TrainConfig, log=print, source: str = 'train.py') -> dict:
     chunk_s, eval_s = [], []  # seconds of every chunk and evaluation in this process (the first ones compile)
     start_step = step
     metric_names = None
-    done = (step, states)  # (step, state) up to which every file is written
+    done = (step, states, pos)  # (step, state, rotation position) up to which every file is written
     last_save = time.perf_counter()
     timed_saves = cfg.checkpoint_interval_s > 0 and jax.process_count() == 1
     try:
         with sigterm_interrupts():
             while step < cfg.train_steps:
                 t1 = time.perf_counter()
-                states, metrics = wait_ready(tr.run_chunk(states, ds))
+                if rot is None:
+                    states, metrics = wait_ready(tr.run_chunk(states, ds))
+                else:
+                    states, metrics, pos = wait_ready(rot.run_chunk(states, pos, step))
                 chunk_s.append(time.perf_counter() - t1)
                 metrics = sharding.to_host(metrics)
                 step += tr.chunk
@@ -231,20 +258,22 @@ def train_run(cfg: TrainConfig, log=print, source: str = 'train.py') -> dict:
                                  [[step, cfg.seed + s, f'{float(ev["success"][s]):.4f}']
                                   + [f'{float(x):.4f}' for x in ev['per_task'][s]] for s in range(cfg.seeds)])
                     tb and tb.add_scalar('eval/success', summary['success_mean'], step)
-                    ckpt.save(step, states)
+                    save(step, states, pos)
                     last_save = time.perf_counter()
                     log(f'step {step}: success {100 * summary["success_mean"]:.1f} +- '
                         f'{100 * summary["success_std"]:.1f} % ({time.perf_counter() - t0:.0f} s)')
                 elif timed_saves and time.perf_counter() - last_save >= cfg.checkpoint_interval_s:
-                    ckpt.save(step, states)
+                    save(step, states, pos)
                     last_save = time.perf_counter()
                 bar and bar.update(tr.chunk)
-                done = (step, states)  # every file is written up to here
+                done = (step, states, pos)  # every file is written up to here
     except KeyboardInterrupt:
         bar and bar.close()
         tb and tb.close()
-        _checkpoint_on_interrupt(ckpt, done, run_dir, log)
+        _checkpoint_on_interrupt(ckpt, save, done, run_dir, log)
         raise
+    finally:
+        rot and rot.close()
     bar and bar.close()
     tb and tb.close()
     ckpt.close()
@@ -255,18 +284,19 @@ def train_run(cfg: TrainConfig, log=print, source: str = 'train.py') -> dict:
     if _writes():
         compile_s = _compile_s([chunk_s[0], eval_s[0]], [chunk_s[1:], eval_s[1:]]) if chunk_s and eval_s else None
         wall = dict(total=summary['wall_clock_s'], compile=compile_s, train=sum(chunk_s), eval=sum(eval_s))
-        write_summary(cfg, run_dir, int(ds.observations.shape[0]), tr.mesh.size, wall,
+        write_summary(cfg, run_dir, size['transitions'], tr.mesh.size, wall,
                       source=source + (f' (resumed at update {start_step})' if start_step else ''), commit=commit)
     return summary
 
 
-def _checkpoint_on_interrupt(ckpt: Checkpoints, done, run_dir: str, log) -> None:
-    """Save the state after the last completed chunk unless a checkpoint already holds it.
-    Not with several processes: orbax saves are collective, and a signal reaches one host."""
-    step, states = done
+def _checkpoint_on_interrupt(ckpt: Checkpoints, save, done, run_dir: str, log) -> None:
+    """Save (`save(step, states, pos)`) the state after the last completed chunk unless a
+    checkpoint already holds it. Not with several processes: orbax saves are collective, and
+    a signal reaches one host."""
+    step, states, pos = done
     latest = ckpt.latest_step()
     if step > (latest if latest is not None else 0) and jax.process_count() == 1:
-        ckpt.save(step, states)
+        save(step, states, pos)
         latest = step
     ckpt.close()
     where = f'the checkpoint at step {latest}' if latest is not None else 'no checkpoint (nothing completed)'

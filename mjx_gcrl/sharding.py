@@ -6,7 +6,8 @@
 - The dataset is replicated on every device, so goal relabelling is a local gather
   (splitting it would turn every batch into a cross-device gather). OGBench's point-maze
   datasets are tens of MB; a run whose dataset does not fit a device's memory is refused
-  before it starts (data.check_fits_device).
+  before it starts (data.check_fits_device), or trains on its shards in rotation
+  (mjx_gcrl.rotation: two shard groups on every device).
 - Collection splits its episode batch over the mesh (padded to a multiple of the mesh
   size, the padding dropped); so does the stand-alone evaluator of one policy.
 

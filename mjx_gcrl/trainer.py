@@ -3,6 +3,8 @@
 Two ways to run the same pieces:
 - `Trainer.init / run_chunk / evaluate`: compiled once each; the host loop in `train_run`
   calls them between chunks for logs, progress and checkpoints.
+  Under --shard-rotation the loop calls `run_rotation` instead (mjx_gcrl.rotation): the
+  same updates, `rotation_steps` of them, on one padded shard group.
 - `make_train(cfg)(keys)`: the whole run (optionally collecting the dataset first) as one
   jitted program, for sweeps and benchmarks.
 
@@ -76,6 +78,9 @@ class Trainer:
         self.init = jax.jit(self._init, out_shardings=per_seed)
         self.run_chunk = jax.jit(self._run_chunk, out_shardings=per_seed)
         self.evaluate = jax.jit(self._evaluate, out_shardings=per_seed)
+        self.rotation_steps = config.rotation_call_steps(cfg)
+        if self.rotation_steps is not None:
+            self.run_rotation = jax.jit(self._run_rotation, out_shardings=per_seed)
 
     def place(self, keys, dataset: data.Dataset):
         """Host seed keys and dataset -> global arrays: keys split over the mesh, dataset replicated."""
@@ -111,11 +116,19 @@ class Trainer:
         metrics['nonfinite'] = sum(jnp.sum(~jnp.isfinite(v)) for v in jax.tree.leaves(infos))
         return TrainState(agent=agent, key=key, step=state.step + num_steps), metrics
 
-    def _run_chunk(self, states, dataset):
+    def _run_steps(self, states, dataset, num_steps):
         states = sharding.constrain_spread(states, self.mesh)
         dataset = sharding.constrain_replicated(dataset, self.mesh)
-        out = jax.vmap(self._chunk_one, in_axes=(0, None, None))(states, dataset, self.chunk)
+        out = jax.vmap(self._chunk_one, in_axes=(0, None, None))(states, dataset, num_steps)
         return sharding.constrain_spread(out, self.mesh)
+
+    def _run_chunk(self, states, dataset):
+        return self._run_steps(states, dataset, self.chunk)
+
+    def _run_rotation(self, states, dataset):
+        """rotation_steps updates on one shard group (a Dataset padded to the largest group's
+        size, with `valid` set): one program for every group."""
+        return self._run_steps(states, dataset, self.rotation_steps)
 
     def _evaluate_one(self, state: TrainState, key):
         def policy(obs, goal, k):
@@ -139,7 +152,8 @@ def make_train(cfg: TrainConfig, collect_dataset: bool = True, num_episodes: int
 
     With `collect_dataset`, the dataset is generated inside the same program from the
     card's recipe (its own seed, so every training seed sees the same data); otherwise
-    pass a Dataset. `evals` has one entry per eval_interval (plus the end).
+    pass a Dataset. `evals` has one entry per eval_interval (plus the end). The dataset is
+    one array here, so --shard-rotation does not apply.
 
     Collection splits its episodes over the Trainer's mesh, then the dataset is replicated
     (one all-gather); training and evaluation split the seeds."""
