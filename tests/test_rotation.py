@@ -156,6 +156,8 @@ def test_resume_mid_group_equals_the_uninterrupted_run(full_run, sharded, tmp_pa
         assert (saved['group'], saved['into'], saved['groups'], saved['updates']) == (1, 10, 3, 20)
         calls, _ = _spy_calls(monkeypatch, cfg)
         resumed = runner.train_run(TrainConfig(resume=cut, progress=False), **QUIET)
+        from mjx_gcrl.evaluate_run import evaluate_run  # eval.py's restore, templated on one group
+        assert evaluate_run(cut)['per_seed'] == full_run['res']['per_seed']
     assert [(s, _group_of(ds, sharded['three']['parts'])) for s, ds in calls] == full_run['calls'][3:]
     assert resumed['per_seed'] == full_run['res']['per_seed']
     for f in ('metrics.csv', 'eval.csv'):
@@ -261,3 +263,24 @@ def test_rotation_is_refused_before_anything_is_loaded_or_compiled(sharded, tiny
         plan.resume(other, 50)
     with pytest.raises(ValueError, match='no shard rotation position'):
         plan.resume({}, 50)
+
+
+def test_geometry_spans_every_group(sharded, monkeypatch):
+    """A speed profile's wall-distance range is the whole dataset's, read group by group
+    (a resumed run's template reads one group: the checkpoint holds the range)."""
+    from mjx_gcrl.trainer import Trainer
+    cfg = TrainConfig(**dict(CFG, agent='pi-gcivl'), eikonal_speed='linear', shard_rotation=20,
+                      dataset_dir=sharded['three']['dir'])
+    tr = Trainer(cfg)
+    plan = rotation.make_plan(_index(sharded), cfg)
+    rot = rotation.ShardRotation(plan, tr, cfg.train_steps, 0, plan.position(0), **QUIET)
+    try:
+        got = rot.geometry()
+        read, real = [], plan.host_group
+        monkeypatch.setattr(rotation.Plan, 'host_group', lambda self, g, verify=True: read.append(g) or real(g, verify))
+        rot.geometry(template=True)
+    finally:
+        rot.close()
+    want = tr.geometry(data.load_dataset(_index(sharded)))
+    assert (float(got.d_min), float(got.d_max)) == (float(want.d_min), float(want.d_max))
+    assert read == [0]
