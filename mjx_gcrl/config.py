@@ -11,6 +11,7 @@ import jax
 from mjx_gcrl import agents, collect, sharding
 from mjx_gcrl.agents import fused
 from mjx_gcrl.data import SamplerConfig
+from mjx_gcrl.env import parse_env_name
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,16 +91,6 @@ class TrainConfig:
     """Several hosts: call jax.distributed.initialize() first (it reads JAX_COORDINATOR_ADDRESS etc.; see README)."""
     progress: bool = True
     """Show a progress bar."""
-
-
-def parse_env_name(name: str) -> tuple[str, str, str]:
-    """'pointmaze-medium-navigate' -> ('point', 'medium', 'navigate')."""
-    name = name[:-3] if name.endswith('-v0') else name
-    parts = name.split('-')
-    if len(parts) != 3 or not parts[0].endswith('maze'):
-        raise ValueError(f'cannot read dataset name {name!r}; expected BODYmaze-MAZE-KIND, '
-                         'e.g. pointmaze-medium-navigate')
-    return parts[0][:-4], parts[1], parts[2]
 
 
 def check(cfg: TrainConfig) -> TrainConfig:

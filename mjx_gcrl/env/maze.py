@@ -15,7 +15,7 @@ four forms, selected by `EnvConfig.walls`:
   agent's reach (its extent around qpos[:2] plus how far it moves in one env step) stays
   below half a cell (2): the point's is 0.7 + 0.28; the ant's see env/ant.py.
 
-A body (env/point.py, env/ant.py) subclasses `MazeEnv` with its model, observation and
+A body (env/point.py, env/ant.py, env/humanoid.py) subclasses `MazeEnv` with its model, observation and
 physics step; the floor, walls, State and reset/step are shared.
 """
 
@@ -43,15 +43,17 @@ class EnvConfig:
     """Which environment to build."""
 
     body: str = 'point'
-    """Agent body: 'point' (OGBench's point mass) or 'ant' (env.BODIES); use `env.make_env(cfg)`."""
+    """Agent body: 'point' (OGBench's point mass), 'ant' or 'humanoid' (env.BODIES); use `env.make_env(cfg)`."""
     maze: str = 'medium'
     """Layout name: a file envs/<maze>.txt."""
     walls: Literal['cells', 'merged', 'local', 'near'] = 'local'
     """Wall geometry in the MJX model (see the module docstring); all are the same solid."""
-    episode_length: int = 1000
-    """Evaluation episode length in env steps (OGBench: 1000 for point and ant mazes)."""
+    episode_length: int | None = None
+    """Evaluation episode length in env steps (None: the body's; OGBench: 1000 for point and
+    ant mazes, 2000 for humanoid mazes, 4000 on the giant one)."""
     integrator: Literal['rk4', 'euler'] = 'rk4'
-    """Physics integrator. OGBench uses RK4; Euler is faster but does not match it."""
+    """Physics integrator of the point and the ant. OGBench uses RK4 for them; Euler is faster
+    but does not match it. (The humanoid always runs OGBench's Euler.)"""
     solver_iterations: int | None = None
     """Constraint solver iterations in MJX (None: the body's `mjx_solver_iterations`).
     OGBench's XML has 100 with tolerance 1e-8, which float32 never reaches: under vmap
@@ -100,6 +102,16 @@ def make_mjx_data(model: mjx.Model) -> mjx.Data:
 
 def env_name(body: str, maze: str) -> str:
     return f'{body}maze-{maze}'
+
+
+def parse_env_name(name: str) -> tuple[str, str, str]:
+    """'pointmaze-medium-navigate' -> ('point', 'medium', 'navigate') (a '-v0' suffix is accepted)."""
+    name = name[:-3] if name.endswith('-v0') else name
+    parts = name.split('-')
+    if len(parts) != 3 or not parts[0].endswith('maze'):
+        raise ValueError(f'cannot read dataset name {name!r}; expected BODYmaze-MAZE-KIND, '
+                         'e.g. pointmaze-medium-navigate')
+    return parts[0][:-4], parts[1], parts[2]
 
 
 def add_floor(spec, maze: Maze | None, **contact):
@@ -176,8 +188,10 @@ class MazeEnv:
     mjx_ls_iterations: int | None = None
 
     def __init__(self, cfg: EnvConfig = EnvConfig(), maze: Maze | None = None):
-        self.cfg = cfg
         self.maze = maze if maze is not None else mazes.load_maze(cfg.maze)
+        if cfg.episode_length is None:
+            cfg = dataclasses.replace(cfg, episode_length=self.default_episode_length(self.maze))
+        self.cfg = cfg
         self.mj_model = self.build_model()
         self.model = put_mjx_model(
             self.mj_model,
@@ -193,6 +207,12 @@ class MazeEnv:
         self._tele_out = jnp.asarray(m.ij_to_xy(m.teleport_out), jnp.float32).reshape(-1, 2)
         if cfg.walls in NUM_MOCAP_WALLS:
             self._wall_table = jnp.asarray(mocap_wall_table(m, cfg.walls), jnp.float32)
+
+    @staticmethod
+    def default_episode_length(maze: Maze) -> int:
+        """OGBench's evaluation episode length on `maze` (point and ant: 1000 everywhere)."""
+        del maze
+        return 1000
 
     def build_model(self) -> mujoco.MjModel:
         raise NotImplementedError
