@@ -18,6 +18,7 @@ import numpy as np
 
 from mjx_gcrl import chunkstore, collect, datafiles, interrupts, sharding
 from mjx_gcrl.env import EnvConfig, MazeEnv, make_env
+from mjx_gcrl.expert import check_expert
 
 # ----------------------------------------------------------------------------------------
 # Chunk size from the device's memory
@@ -152,6 +153,7 @@ def write_dataset(name: str, out_dir: str = collect.DATASETS_DIR, num_episodes: 
     n = recipe.num_episodes if num_episodes is None else num_episodes
     seed = recipe.seed if seed is None else seed
     recipe = dataclasses.replace(recipe, num_episodes=n, seed=seed).check()
+    check_expert(recipe.body)  # before anything is built or written
     if output not in OUTPUTS:
         raise ValueError(f'output = {output!r}; one of {", ".join(OUTPUTS)}')
     n_val = max(1, n // 10)

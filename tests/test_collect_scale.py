@@ -247,7 +247,7 @@ def test_shards_load_like_the_merged_file(reference, tmp_path, monkeypatch):
     (dict(noise='0.5'), r"noise = '0.5'"),
     (dict(kind='wander'), r"unknown dataset kind 'wander'; one of navigate, stitch, explore"),
     (dict(maze='huge'), r"unknown maze 'huge'; one of .*medium"),
-    (dict(body='humanoid'), r"unknown body 'humanoid'; one of point, ant"),
+    (dict(body='snake'), r"unknown body 'snake'; one of point, ant, humanoid"),
     (dict(seed=-1), r'seed = -1'),
     (dict(colour='red'), r"unknown recipe fields \['colour'\]"),
     ('top', r"unknown card keys \['size'\]; known: \['description', 'recipe'\]"),
