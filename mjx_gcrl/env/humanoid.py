@@ -252,6 +252,11 @@ class HumanoidMazeEnv(MazeEnv):
         c = mjx.collision(self.model, mjx.kinematics(self.model, d))._impl.contact
         return (c.dist < 0).any()  # margins are 0: MuJoCo reports a contact where the geoms overlap
 
+    def _init_pair(self, k_goal, k_init):
+        # One vmapped draw loop, not two: its collision pass compiles once (the same draws).
+        both = jax.vmap(self._init_data)(jnp.stack([k_goal, k_init]))
+        return jax.tree_util.tree_map(lambda x: x[0], both), jax.tree_util.tree_map(lambda x: x[1], both)
+
     def _init_data(self, key):
         """OGBench's humanoid reset: qpos0 (torso at z 1.5) with a random orientation (a
         uniform [0, 1)^4 quaternion, normalised) and every hinge uniform in its range, qvel

@@ -242,6 +242,10 @@ class MazeEnv:
         qvel = 0.1 * jax.random.normal(k2, (self.mj_model.nv,))
         return d.replace(qpos=qpos, qvel=qvel)
 
+    def _init_pair(self, k_goal, k_init):
+        """The two `_init_data` draws of a reset (the goal's, the start's)."""
+        return self._init_data(k_goal), self._init_data(k_init)
+
     def _place_walls(self, data):
         """Move the mocap wall boxes to the agent's cell (from qpos[:2] when the step starts)."""
         if self.cfg.walls not in NUM_MOCAP_WALLS:
@@ -285,11 +289,11 @@ class MazeEnv:
 
         init_xy and goal_xy are used as given (callers add the start/goal noise)."""
         k_goal, k_acts, k_init, k_state = jax.random.split(key, 4)
-        data = self._init_data(k_goal)
+        data, init = self._init_pair(k_goal, k_init)
         acts = jax.random.uniform(k_acts, (self.num_random_reset_steps, self.act_dim), minval=-1.0, maxval=1.0)
         data, _ = jax.lax.scan(lambda d, a: (self.physics(d, a), None), data, acts)
         goal_obs = self.get_obs(self.set_xy(data, goal_xy))
-        data = self.set_xy(self._init_data(k_init), init_xy)
+        data = self.set_xy(init, init_xy)
         return State(data=data, obs=self.get_obs(data), goal_xy=goal_xy, goal_obs=goal_obs, key=k_state,
                      t=jnp.zeros((), jnp.int32), success=jnp.zeros((), bool), done=jnp.zeros((), bool))
 
