@@ -200,6 +200,19 @@ class HumanoidMazeEnv(MazeEnv):
     act_dim = 21
     success_radius = 0.5
     num_random_reset_steps = 40
+    # MJX budget (the C-engine model keeps OGBench's 100 / 50 and every contact). Measured
+    # against the C engine from 8 near-wall states (landed, pushed into a wall; walls touched
+    # on 29% of steps) on a CPU, bench/bench_humanoid.py, max / median |state error|:
+    #   after step   1        5        10       20
+    #   8 / 4      1.0e-3   1.8e-3   3.4e-3   2.2e-2 / 2.8e-3 (medians 1e-4 .. 2.8e-3)
+    #   100 / 50   1.0e-3   1.9e-3   3.4e-3   4.6e-3 / 2.8e-3
+    #   C, 1e-6    2.1e-4   3.8e-4   1.3e-3   8.6e-4 / 4.9e-4 (the C engine against itself)
+    # 8 / 4 equals 100 / 50 up to step 10 and in the median at 20 (one start of 8 parts more
+    # by step 20), at 2.5x its speed; the step-1 error is the same for both, so it is not the
+    # solver's (float32 rounding, most likely; not checked against MJX in float64). Contacts:
+    # the C engine never had more than 16 active in 400 near-wall steps, so MJX keeps the 32
+    # deepest per contact dimension (frictionless self-contacts; floor and walls); the
+    # effect of keeping all of them was not measured.
     mjx_solver_iterations = 8
     mjx_ls_iterations = 4
     mjx_max_contacts = 32
