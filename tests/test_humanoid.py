@@ -150,10 +150,11 @@ def test_reset_and_observation_match_ogbench(medium):
     same state; start and goal observations distributed as ogbench's own resets (the goal
     after 40 random steps: the humanoid has landed)."""
     env, reset, _ = medium
-    n = 48
+    n, batch = 48, 8  # batches of 8: XLA's CPU runtime was seen to hang on this program at 48 worlds
     keys = jax.random.split(jax.random.PRNGKey(0), n)
     tasks = jnp.arange(n) % env.num_tasks
-    s = reset(keys, tasks)
+    parts = [reset(keys[i:i + batch], tasks[i:i + batch]) for i in range(0, n, batch)]
+    s = jax.tree_util.tree_map(lambda *x: np.concatenate(x), *parts)
     obs, goal_obs = np.asarray(s.obs, np.float64), np.asarray(s.goal_obs, np.float64)
     qpos, qvel = np.asarray(s.data.qpos, np.float64), np.asarray(s.data.qvel, np.float64)
     assert obs.shape == goal_obs.shape == (n, 69) and np.isfinite(goal_obs).all()
