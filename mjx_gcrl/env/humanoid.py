@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from mujoco import mjx
+from mujoco.mjx._src import smooth
 
 from mjx_gcrl.env import physics
 from mjx_gcrl.env.maze import EnvConfig, MazeEnv, add_floor, add_walls, make_mjx_data
@@ -242,10 +243,7 @@ class HumanoidMazeEnv(MazeEnv):
         d = mjx.com_vel(m, mjx.com_pos(m, mjx.kinematics(m, data)))
         rot = d.xmat[torso]
         limbs = (d.xpos[np.array([BODY_ID[n] for n in EXTREMITIES])] - d.xpos[torso]) @ rot
-        ang, lin = d.cvel[1:, :3], d.cvel[1:, 3:]
-        v = lin - jnp.cross(d.xipos[1:] - d.subtree_com[torso], ang)  # velocity at each body's com
-        mass = m.body_mass[1:]
-        com_vel = (mass[:, None] * v).sum(0) / mass.sum()
+        com_vel = smooth.subtree_vel(m, d)._impl.subtree_linvel[torso]  # MuJoCo's subtreelinvel sensor
         return jnp.concatenate([data.qpos[:2], data.qpos[7:], d.xpos[BODY_ID[HEAD], 2:], limbs.reshape(-1),
                                 rot[2], com_vel, data.qvel])
 
