@@ -143,6 +143,7 @@ def test_interface(medium):
     assert giant.cfg.episode_length == 4000 and giant.maze.name == 'giant'
 
 
+@pytest.mark.slow  # minutes of CPU compile: python -m pytest -m slow tests/test_humanoid.py
 def test_reset_and_observation_match_ogbench(medium):
     """reset under jit: OGBench's humanoid start pose (torso at z 1.5, a normalised [0, 1)^4
     quaternion, hinges uniform in their ranges, no overlapping geoms, qvel 0.1 N(0, 1)) at
@@ -184,6 +185,7 @@ def test_reset_and_observation_match_ogbench(medium):
     assert np.median(goal_obs[:, 23]) < 0.5  # landed: the head near the floor after 40 steps (1 s)
 
 
+@pytest.mark.slow  # minutes of CPU compile: python -m pytest -m slow tests/test_humanoid.py
 def test_step_matches_c_engine_and_ogbench(medium):
     """step under jit (vmapped, float32) from near-wall states (landed, pushed towards a wall)
     vs ogbench's own env.step() (C engine, float64), 10 steps of random actions: the same
