@@ -393,6 +393,7 @@ def tiny_success(tiny_runs):
             for i, name in enumerate(NAMES)}
 
 
+@pytest.mark.slow  # ~3.5 min of 2-core CPU, over CI's budget: python -m pytest -m slow tests/test_qrl.py
 def test_tiny_maze_trains_resumes_and_learns(tiny_runs, tiny_success):
     """For each agent: the resumed run ends where an uninterrupted one does; then the
     thresholds (`LEAST`), against 0 for the same agent untrained on the same 50 episodes. The

@@ -128,11 +128,11 @@ def test_vmapped_seeds_equal_separate_runs(small_cfg, tiny_dataset_dir, agent):
         np.testing.assert_allclose(np.asarray(a)[1], np.asarray(b)[0], rtol=2e-4, atol=2e-5)
 
 
-@pytest.mark.parametrize('agent', ['gcivl', 'gcbc', 'gciql', 'crl'])  # pi-gciql: gciql's pytree
+@pytest.mark.parametrize('agent', ['gcivl', 'gciql', 'crl', 'qrl'])  # pi-gciql: gciql's pytree; qrl: its multiplier
 def test_resume_gives_the_same_numbers(small_cfg, agent, cheap_eval, tmp_path, monkeypatch):
     """train.py's path (runner.train_run), interrupted after its first checkpoint and resumed,
     gives an uninterrupted run's numbers and files; eval.py's path restores the checkpoint."""
-    small_cfg = dataclasses.replace(small_cfg, agent=agent)
+    small_cfg = dataclasses.replace(small_cfg, agent=agent, latent_dim=64 if agent == 'qrl' else None)
     full = runner.train_run(dataclasses.replace(small_cfg, run_dir=str(tmp_path / 'full')), log=lambda *_: None)
 
     # Interrupt the second run right after its first checkpoint.
