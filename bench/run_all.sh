@@ -90,10 +90,11 @@ if [ "${1:-}" = zoo ]; then
   timeout 120 python3 collect.py --dataset pointmaze-medium-navigate --out-dir /tmp/ds 2>&1 | grep -v -i warp | tail -2
   n=$(nvidia-smi -L | grep -c '^GPU ')
   agents=${ZOO_AGENTS:-all}
-  CUDA_VISIBLE_DEVICES=0 run 540 bench/bench_train.py --agents ${ZOO_TRAIN_AGENTS:-hiql gcbc gciql pi-gciql crl} \
+  CUDA_VISIBLE_DEVICES=0 run 540 bench/bench_train.py --agents ${ZOO_TRAIN_AGENTS:-hiql gcbc gciql pi-gciql crl qrl pi-qrl pi-hiqrl} \
       --chunk 500 --host-updates 0 --configs ${ZOO_CONFIGS:-bfloat16:8} --dataset-dir /tmp/ds --out-name zoo_train.md &
-  run 570 bench/learning_check.py --agents $agents --seeds 4 --train-steps "${ZOO_STEPS:-50000}" --dataset-dir /tmp/ds \
-      --gpus $(seq -s ' ' 1 $((n - 1))) --agent-timeout-s 560 &
+  # the learning check needs the other GPUs: on a one-GPU machine only the seed-updates/s table runs
+  [ "$n" -gt 1 ] && run 570 bench/learning_check.py --agents $agents --seeds 4 --train-steps "${ZOO_STEPS:-50000}" \
+      --dataset-dir /tmp/ds --gpus $(seq -s ' ' 1 $((n - 1))) --agent-timeout-s 560 &
   wait; fold
   exit
 fi
