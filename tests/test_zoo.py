@@ -351,3 +351,56 @@ def test_learning_check_table(tiny_dataset_dir, monkeypatch, tmp_path):
                                        '--out-name=x.md']) == ['--seeds', '4', '--dtype=bfloat16']
     with pytest.raises(SystemExit, match='unknown agent'):
         learning_check.main(['--agents', 'sac', '--gpus'])
+
+
+# ----------------------------------------------------------------------------------------
+# Learning on the tiny maze, without a rollout.
+
+ORACLE_BARS = {'gcbc': (1000, 0.5), 'crl': (1000, 0.25), 'pi-gciql': (3000, 0.3)}
+"""(updates, least mean cosine) of the agents without a success bar in CI: on the tiny maze
+their success at CI-sized updates (16%, 16%, 22% on one draw of the data, GCBC 4% on another)
+sits too near the untrained 0% for a bar. Measured on two collections of the tiny dataset,
+seed 0, 512 pairs: GCBC 0.66 / 0.76 at 1000 updates, CRL 0.41 / 0.47 at 1000, Pi-GCIQL 0.38
+at 3000 and 0.20 after one update (GCIQL, whose success bar is in test_train, 0.44 at 3000);
+untrained 0.24-0.25, -0.13 to -0.15 and 0.22."""
+
+
+@pytest.mark.parametrize('name', sorted(ORACLE_BARS))
+def test_trained_actor_follows_the_bfs_oracle(name, tiny_dataset_dir):
+    """The tiny dataset's actions are the BFS oracle's direction plus noise, so an actor that
+    learns from it points where the oracle does: the mean cosine between its deterministic
+    action and the oracle's direction from a dataset state towards another dataset state's
+    cell (pairs drawn at random, where the oracle moves) rises above the untrained actor's,
+    to the bar of `ORACLE_BARS`."""
+    import os
+
+    from mjx_gcrl import data
+    from mjx_gcrl.env import mazes
+    from mjx_gcrl.trainer import Trainer, seed_keys
+
+    updates, least = ORACLE_BARS[name]
+    ds = data.load_dataset(os.path.join(tiny_dataset_dir, 'pointmaze-tiny-navigate-v0.npz'))
+    cfg = TrainConfig(env='pointmaze-tiny-navigate', agent=name, seeds=1, batch_size=256, hidden_dims=(64, 64),
+                      train_steps=updates, eval_interval=updates, log_interval=updates, progress=False,
+                      dataset_dir=tiny_dataset_dir)
+    tr = Trainer(cfg)
+    start = tr.init(seed_keys(cfg), None)
+    end, metrics = tr.run_chunk(start, ds)
+    assert int(np.sum(metrics['nonfinite'])) == 0
+    rng = np.random.default_rng(0)
+    obs = ds.observations[rng.integers(0, ds.size, 512)]
+    goals = ds.observations[rng.integers(0, ds.size, 512)]
+    t = tr.env.tables
+
+    def direction(p, g):
+        sub = mazes.oracle_subgoal(t, p, mazes.cell_of(t, g))
+        return (sub - p) / (jnp.linalg.norm(sub - p) + 1e-6)
+    d = jax.vmap(direction)(obs[:, :2], goals[:, :2])
+    moving = np.asarray(jnp.linalg.norm(d, axis=-1) > 0.5)
+
+    def cosine(agent):
+        a = jax.tree.map(lambda x: x[0], agent).sample_actions(obs, goals, jax.random.PRNGKey(0), temperature=0.0)
+        c = jnp.sum(a * d, -1) / (jnp.linalg.norm(a, axis=-1) * jnp.linalg.norm(d, axis=-1) + 1e-9)
+        return float(np.asarray(c)[moving].mean())
+    before, after = cosine(start.agent), cosine(end.agent)
+    assert after >= least and after >= before + 0.1, (name, before, after)
