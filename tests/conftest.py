@@ -77,7 +77,7 @@ def cheap_eval():
 # The longest tests (minutes each on a 2-core CI box) start first, so that with
 # `-n 2 --maxschedchunk 1` the workers take the rest as they free up (longest first).
 _LONGEST_FIRST = ('test_tiny_maze_learns_in_one_program', 'test_tiny_maze_trains_resumes_and_learns',
-                  'test_resume_gives_the_same_numbers',
+                  'test_trained_actor_follows_the_bfs_oracle', 'test_resume_gives_the_same_numbers',
                   'test_interrupt_mid_chunk_saves_the_last_completed_chunk',
                   'test_timed_checkpoints_between_evaluations',
                   'test_four_devices_give_the_numbers_of_one')

@@ -356,13 +356,16 @@ def test_learning_check_table(tiny_dataset_dir, monkeypatch, tmp_path):
 # ----------------------------------------------------------------------------------------
 # Learning on the tiny maze, without a rollout.
 
-ORACLE_BARS = {'gcbc': (1000, 0.5), 'crl': (1000, 0.25), 'pi-gciql': (3000, 0.3)}
+ORACLE_BARS = {'gcbc': (1000, 0.5), 'crl': (1000, 0.25), 'pi-gciql': (3000, 0.3),
+               'qrl': (1000, 0.3), 'pi-qrl': (1000, 0.35), 'pi-hiqrl': (1000, 0.35)}
 """(updates, least mean cosine) of the agents without a success bar in CI: on the tiny maze
 their success at CI-sized updates (16%, 16%, 22% on one draw of the data, GCBC 4% on another)
 sits too near the untrained 0% for a bar. Measured on two collections of the tiny dataset,
 seed 0, 512 pairs: GCBC 0.66 / 0.76 at 1000 updates, CRL 0.41 / 0.47 at 1000, Pi-GCIQL 0.38
 at 3000 and 0.20 after one update (GCIQL, whose success bar is in test_train, 0.44 at 3000);
-untrained 0.24-0.25, -0.13 to -0.15 and 0.22."""
+untrained 0.24-0.25, -0.13 to -0.15 and 0.22. The quasimetric agents (latent 64), whose
+tiny-maze success run is marked slow: QRL 0.51, Pi-QRL 0.64, Pi-HiQRL 0.62 at 1000 updates,
+untrained -0.15, -0.15, -0.05."""
 
 
 @pytest.mark.parametrize('name', sorted(ORACLE_BARS))
@@ -382,7 +385,7 @@ def test_trained_actor_follows_the_bfs_oracle(name, tiny_dataset_dir):
     ds = data.load_dataset(os.path.join(tiny_dataset_dir, 'pointmaze-tiny-navigate-v0.npz'))
     cfg = TrainConfig(env='pointmaze-tiny-navigate', agent=name, seeds=1, batch_size=256, hidden_dims=(64, 64),
                       train_steps=updates, eval_interval=updates, log_interval=updates, progress=False,
-                      dataset_dir=tiny_dataset_dir)
+                      dataset_dir=tiny_dataset_dir, latent_dim=64 if name.endswith('qrl') else None)
     tr = Trainer(cfg)
     start = tr.init(seed_keys(cfg), None)
     end, metrics = tr.run_chunk(start, ds)
