@@ -7,6 +7,7 @@ values in tests/test_agents.py); an algorithm file composes them.
 
 from __future__ import annotations
 
+import flax
 import jax
 import jax.numpy as jnp
 import optax
@@ -139,3 +140,19 @@ def apply_gradients(agent, batch, key):
     updates, opt_state = optimizer(agent.config).update(grads, agent.opt_state, params)
     info['grad_norm'] = optax.tree.norm(grads)
     return optax.apply_updates(params, updates), opt_state, info
+
+
+class OneActorAgent(flax.struct.PyTreeNode):
+    """The policy of the agents with one goal-conditioned actor on concat(s, g) (GCBC, GCIVL,
+    GCIQL, CRL, QRL), and the update of those without a target net. Subclasses hold `nets`
+    (with `actor`), `params`, `opt_state`, `rng` and define `total_loss`."""
+
+    def update(self, batch):
+        rng, key = jax.random.split(self.rng)
+        params, opt_state, info = apply_gradients(self, batch, key)
+        return self.replace(params=params, opt_state=opt_state, rng=rng), info
+
+    def sample_actions(self, observations, goals, key=None, temperature=0.0):
+        """Actions in [-1, 1] for one state [d] or a batch [B, d]; temperature 0 (or key None) = mode."""
+        dist = self.nets.actor.apply({'params': self.params['actor']}, jnp.concatenate([observations, goals], -1))
+        return jnp.clip(dist.sample(key, temperature), -1.0, 1.0)

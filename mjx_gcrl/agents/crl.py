@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mjx_gcrl.agents.common import apply_gradients, ddpgbc_actor_loss, optimizer, prefixed, trainable
+from mjx_gcrl.agents.common import OneActorAgent, ddpgbc_actor_loss, optimizer, prefixed, trainable
 from mjx_gcrl.agents.networks import MLP, Dtype, GCActor, check_fold_norm, ensemblize
 
 
@@ -109,7 +109,7 @@ class CRLNetworks(NamedTuple):
     actor: GCActor
 
 
-class CRLAgent(flax.struct.PyTreeNode):
+class CRLAgent(OneActorAgent):
     """params: {'critic', 'actor'}."""
 
     params: dict
@@ -159,12 +159,3 @@ class CRLAgent(flax.struct.PyTreeNode):
         total = c_loss + a_loss
         return total, {**prefixed('critic', c_info), **prefixed('actor', a_info), 'total_loss': total}
 
-    def update(self, batch):
-        rng, key = jax.random.split(self.rng)
-        params, opt_state, info = apply_gradients(self, batch, key)
-        return self.replace(params=params, opt_state=opt_state, rng=rng), info
-
-    def sample_actions(self, observations, goals, key=None, temperature=0.0):
-        """Actions in [-1, 1] for one state [d] or a batch [B, d]; temperature 0 (or key None) = mode."""
-        dist = self.nets.actor.apply({'params': self.params['actor']}, jnp.concatenate([observations, goals], -1))
-        return jnp.clip(dist.sample(key, temperature), -1.0, 1.0)

@@ -14,7 +14,7 @@ import flax
 import jax
 import jax.numpy as jnp
 
-from mjx_gcrl.agents.common import apply_gradients, optimizer, prefixed, trainable
+from mjx_gcrl.agents.common import OneActorAgent, optimizer, prefixed, trainable
 from mjx_gcrl.agents.networks import GCActor, check_fold_norm
 
 
@@ -47,7 +47,7 @@ def bc_loss(log_prob):
     return -jnp.mean(log_prob)
 
 
-class GCBCAgent(flax.struct.PyTreeNode):
+class GCBCAgent(OneActorAgent):
     """params: {'actor'}."""
 
     params: dict
@@ -79,12 +79,3 @@ class GCBCAgent(flax.struct.PyTreeNode):
         loss, info = self.actor_loss(batch, grad_params)
         return loss, {**prefixed('actor', info), 'total_loss': loss}
 
-    def update(self, batch):
-        rng, key = jax.random.split(self.rng)
-        params, opt_state, info = apply_gradients(self, batch, key)
-        return self.replace(params=params, opt_state=opt_state, rng=rng), info
-
-    def sample_actions(self, observations, goals, key=None, temperature=0.0):
-        """Actions in [-1, 1] for one state [d] or a batch [B, d]; temperature 0 (or key None) = mode."""
-        dist = self.nets.actor.apply({'params': self.params['actor']}, jnp.concatenate([observations, goals], -1))
-        return jnp.clip(dist.sample(key, temperature), -1.0, 1.0)

@@ -31,8 +31,8 @@ import jax
 import jax.numpy as jnp
 
 from mjx_gcrl.agents import eikonal, fused
-from mjx_gcrl.agents.common import (apply_gradients, ddpgbc_actor_loss, expectile_loss, online_value_and_eikonal,
-                                    optimizer, polyak, prefixed, trainable)
+from mjx_gcrl.agents.common import (OneActorAgent, apply_gradients, ddpgbc_actor_loss, expectile_loss,
+                                    online_value_and_eikonal, optimizer, polyak, prefixed, trainable)
 from mjx_gcrl.agents.eikonal import EikonalConfig, SpeedGeometry
 from mjx_gcrl.agents.networks import GCActor, GCValue, check_fold_norm
 
@@ -97,7 +97,7 @@ def critic_loss(q, target):
     return jnp.sum(jnp.mean((q - target) ** 2, axis=-1))
 
 
-class GCIQLAgent(flax.struct.PyTreeNode):
+class GCIQLAgent(OneActorAgent):
     """params: {'value', 'critic', 'target_critic', 'actor'}."""
 
     params: dict
@@ -177,7 +177,3 @@ class GCIQLAgent(flax.struct.PyTreeNode):
         target = polyak(self.params['critic'], self.params['target_critic'], self.config.tau)
         return self.replace(params={**params, 'target_critic': target}, opt_state=opt_state, rng=rng), info
 
-    def sample_actions(self, observations, goals, key=None, temperature=0.0):
-        """Actions in [-1, 1] for one state [d] or a batch [B, d]; temperature 0 (or key None) = mode."""
-        dist = self.nets.actor.apply({'params': self.params['actor']}, jnp.concatenate([observations, goals], -1))
-        return jnp.clip(dist.sample(key, temperature), -1.0, 1.0)

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 
 from mjx_gcrl.agents import eikonal, fused
-from mjx_gcrl.agents.common import (actor_info, apply_gradients, awr_loss, awr_weights, ivl_value_loss,
+from mjx_gcrl.agents.common import (OneActorAgent, actor_info, apply_gradients, awr_loss, awr_weights, ivl_value_loss,
                                     online_value_and_eikonal, optimizer, polyak, prefixed, trainable)
 from mjx_gcrl.agents.eikonal import EikonalConfig, SpeedGeometry
 from mjx_gcrl.agents.networks import GCActor, GCValue, check_fold_norm
@@ -69,7 +69,7 @@ def build_networks(cfg: GCIVLConfig, act_dim: int) -> GCIVLNetworks:
         actor=GCActor(tuple(cfg.actor_hidden_dims), act_dim, layer_norm=cfg.actor_layer_norm, **kw))
 
 
-class GCIVLAgent(flax.struct.PyTreeNode):
+class GCIVLAgent(OneActorAgent):
     """params: {'value', 'target_value', 'actor'}."""
 
     params: dict
@@ -142,7 +142,3 @@ class GCIVLAgent(flax.struct.PyTreeNode):
         target = polyak(self.params['value'], self.params['target_value'], self.config.tau)
         return self.replace(params={**params, 'target_value': target}, opt_state=opt_state, rng=rng), info
 
-    def sample_actions(self, observations, goals, key=None, temperature=0.0):
-        """Actions in [-1, 1] for one state [d] or a batch [B, d]; temperature 0 (or key None) = mode."""
-        dist = self.nets.actor.apply({'params': self.params['actor']}, jnp.concatenate([observations, goals], -1))
-        return jnp.clip(dist.sample(key, temperature), -1.0, 1.0)

@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from mjx_gcrl.agents import eikonal, fused, quasimetric
-from mjx_gcrl.agents.common import (actor_info, apply_gradients, awr_loss, awr_weights, ddpgbc_loss, optimizer,
+from mjx_gcrl.agents.common import (OneActorAgent, actor_info, awr_loss, awr_weights, ddpgbc_loss, optimizer,
                                     prefixed, trainable)
 from mjx_gcrl.agents.eikonal import EikonalConfig, SpeedGeometry
 from mjx_gcrl.agents.networks import MLP, GCActor, check_fold_norm
@@ -101,7 +101,7 @@ def build_networks(cfg: QRLConfig, act_dim: int) -> QRLNetworks:
         dynamics=dynamics)
 
 
-class QRLAgent(flax.struct.PyTreeNode):
+class QRLAgent(OneActorAgent):
     """params: {'value', 'actor'}, plus 'dynamics' (DDPG+BC) and 'log_lam' (the dual's
     multiplier, log lambda, initially 0; plain QRL only)."""
 
@@ -196,12 +196,3 @@ class QRLAgent(flax.struct.PyTreeNode):
         info['total_loss'] = total
         return total, info
 
-    def update(self, batch):
-        rng, key = jax.random.split(self.rng)
-        params, opt_state, info = apply_gradients(self, batch, key)
-        return self.replace(params=params, opt_state=opt_state, rng=rng), info
-
-    def sample_actions(self, observations, goals, key=None, temperature=0.0):
-        """Actions in [-1, 1] for one state [d] or a batch [B, d]; temperature 0 (or key None) = mode."""
-        dist = self.nets.actor.apply({'params': self.params['actor']}, jnp.concatenate([observations, goals], -1))
-        return jnp.clip(dist.sample(key, temperature), -1.0, 1.0)
