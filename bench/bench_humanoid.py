@@ -1,9 +1,20 @@
 """Humanoid maze: MJX (float32) against MuJoCo's C engine (float64) from near-wall states,
 per MJX solver budget and contact cap, beside the C engine against itself started 1e-6 away
-(the floor any float32 run can reach on chaotic contacts), and env steps/s.
+(the floor any float32 run can reach on chaotic contacts), and env steps/s; or (--throughput)
+the env's steps/s at scale beside the C engine's on one CPU core.
 
   python bench/bench_humanoid.py --steps 10 --envs 4                        # CPU check (~2 min)
   python bench/bench_humanoid.py --solvers default 100/50 4/4 --max-contacts -1 0 --steps 20 --envs 16
+  python bench/bench_humanoid.py --throughput --worlds 1024 8192 --layouts medium giant [--steps 100]
+  python bench/bench_humanoid.py --throughput --worlds 8 --layouts tiny --steps 5   # CPU check (~2 min)
+
+Throughput: per layout, `jax.vmap(env.reset)` of max(--worlds) worlds (task i % num_tasks;
+in batches of 8 on a CPU, where XLA's runtime was seen to hang on 48 worlds of this reset's
+while loop), then per --worlds the first that many of them, `--steps` env steps of random
+actions in [-1, 1]^21 (vmapped `env.step` in a jitted `lax.scan`; one compile per layout x
+worlds). Baseline, same run: MuJoCo's C engine on the per-cell model (ogbench's env's
+physics, tests/test_humanoid.py) on one CPU core, `--c-steps` env steps of frame_skip
+mj_steps under random actions, episodes of `--steps` steps from the first 8 MJX reset states.
 
 Starts (humanoid.near_wall_starts): OGBench's reset pose, 40 random-action steps (it lands),
 then moved next to a wall with a push towards it; then `--steps` env steps of random
@@ -13,10 +24,13 @@ on a CPU). Error: max over the state (qpos, qvel) after step t, max / median ove
 """
 
 import argparse
+import os
+import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import mujoco
 from mujoco import mjx
 
 from bench.common import table, timed
@@ -58,6 +72,88 @@ def errs(traj, ref):
     return e
 
 
+def batched_reset(env, n, seed=0):
+    """n reset States (task i % num_tasks) and the seconds it took (compile included): one
+    vmapped batch, or batches of 8 on a CPU (XLA's CPU runtime was seen to hang at 48)."""
+    reset = jax.jit(jax.vmap(env.reset))
+    chunk = 8 if jax.default_backend() == 'cpu' else n
+    m = -(-n // chunk) * chunk  # equal batches: one compile
+    keys = jax.random.split(jax.random.PRNGKey(seed), m)
+    tasks = jnp.arange(m) % env.num_tasks
+    t0 = time.perf_counter()
+    parts = [reset(keys[i:i + chunk], tasks[i:i + chunk]) for i in range(0, m, chunk)]
+    states = parts[0] if len(parts) == 1 else jax.tree.map(lambda *x: jnp.concatenate(x), *parts)
+    states = jax.block_until_ready(jax.tree.map(lambda x: x[:n], states))
+    return states, time.perf_counter() - t0
+
+
+def make_steps(env):
+    """jit(states, acts [T, B, 21]) -> the states after T vmapped env steps."""
+    step = jax.vmap(env.step)
+    return jax.jit(lambda states, acts: jax.lax.scan(lambda s, a: (step(s, a), None), states, acts)[0])
+
+
+def c_steps_per_s(maze, qpos, qvel, steps, total, frame_skip, seed=3):
+    """MuJoCo's C engine on the per-cell model, pinned to one CPU core: `total` env steps
+    (frame_skip mj_steps each) of random actions, episodes of `steps` from (qpos, qvel) [P, 28 / 27]."""
+    ref = humanoid.build_humanoid_spec(maze, 'cells').compile()
+    d = mujoco.MjData(ref)
+    acts = np.random.default_rng(seed).uniform(-1, 1, (total, ref.nu))
+    cpus = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {min(cpus)})
+    try:
+        t0 = time.perf_counter()
+        for i, a in enumerate(acts):
+            if i % steps == 0:
+                mujoco.mj_resetData(ref, d)
+                k = (i // steps) % len(qpos)
+                d.qpos[:], d.qvel[:] = qpos[k], qvel[k]
+            d.ctrl[:] = a
+            mujoco.mj_step(ref, d, nstep=frame_skip)
+        dt = time.perf_counter() - t0
+    finally:
+        os.sched_setaffinity(0, cpus)
+    return total / dt, bool(np.isfinite(d.qpos).all())
+
+
+def throughput(a):
+    steps = a.steps or 100
+    rows = []
+    header = ['layout', 'engine', 'worlds', 'reset s (max worlds, incl. compile)', 'compile s', 'run s',
+              'env steps/s', 'vs C engine', 'finite']
+    title = (f'humanoid maze env steps/s on {jax.devices()[0].device_kind} (walls {a.walls}, {steps} env steps of '
+             f'random actions per run, 5 physics steps each) beside the C engine on one CPU core')
+    for layout in a.layouts:
+        env = make_env(EnvConfig(body='humanoid', maze=layout, walls=a.walls))
+        all_states, reset_s = batched_reset(env, max(a.worlds))
+        print(f'{layout}: reset of {max(a.worlds)} worlds {reset_s:.1f} s (compile included)', flush=True)
+        q0 = np.asarray(all_states.data.qpos[:8], np.float64)
+        v0 = np.asarray(all_states.data.qvel[:8], np.float64)
+        c_sps, c_ok = c_steps_per_s(env.maze, q0, v0, steps, a.c_steps, env.frame_skip)
+        rows.append([layout, f'C engine (MuJoCo {mujoco.__version__}, per-cell walls, 1 core, baseline)', 1, '-', '-',
+                     f'{a.c_steps / c_sps:.2f}', f'{c_sps:,.0f}', '1.0x', f'{c_ok}'])
+        print(rows[-1], flush=True)
+        run = make_steps(env)
+        label = f'MJX (solver {env.mj_model.opt.iterations}/{env.mj_model.opt.ls_iterations})'
+        for i, w in enumerate(a.worlds):
+            states = jax.tree.map(lambda x: x[:w], all_states)
+            acts = jax.random.uniform(jax.random.PRNGKey(w), (steps, w, env.act_dim), minval=-1.0, maxval=1.0)
+            try:
+                first, best, out = timed(run, states, acts, repeats=a.repeats)
+            except Exception as e:  # e.g. out of device memory
+                rows.append([layout, label, w, '-', '-', '-', f'failed: {type(e).__name__}', '-', '-'])
+                print(rows[-1], str(e)[:200], flush=True)
+                continue
+            finite = float(jnp.isfinite(out.data.qpos).all(-1).mean())
+            sps = w * steps / best
+            rows.append([layout, label, w, f'{reset_s:.1f}' if i == 0 else '', f'{first - best:.1f}', f'{best:.2f}',
+                         f'{sps:,.0f}', f'{sps / c_sps:.1f}x', f'{finite:.3f}'])
+            print(rows[-1], flush=True)
+            del states, acts, out
+        # the table so far after each layout: a run cut off at its time limit keeps what it measured
+        table(title, header, rows, 'bench_humanoid_throughput.md')
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument('--layout', default='medium')
@@ -66,9 +162,18 @@ def main():
     p.add_argument('--max-contacts', nargs='+', type=int, default=[-1],
                    help='contacts MJX keeps per contact dimension (0: all; -1: HumanoidMazeEnv\'s default)')
     p.add_argument('--walls', default='local')
-    p.add_argument('--steps', type=int, default=20, help='env steps from each start')
+    p.add_argument('--steps', type=int, default=None,
+                   help='env steps from each start (default 20); --throughput: per timed run (default 100)')
     p.add_argument('--envs', type=int, default=8, help='near-wall starts')
+    p.add_argument('--throughput', action='store_true', help='env steps/s at scale beside the C engine instead')
+    p.add_argument('--worlds', nargs='+', type=int, default=[1024, 8192], help='--throughput: vmapped worlds')
+    p.add_argument('--layouts', nargs='+', default=['medium', 'giant'], help='--throughput: layouts')
+    p.add_argument('--c-steps', type=int, default=2000, help='--throughput: C-engine env steps per layout')
+    p.add_argument('--repeats', type=int, default=2, help='--throughput: timed runs after the first (best kept)')
     a = p.parse_args()
+    if a.throughput:
+        return throughput(a)
+    a.steps = a.steps or 20
     maze = mazes.load_maze(a.layout)
     ref, qpos, qvel = starts(maze, a.envs)
     acts = np.random.default_rng(2).uniform(-1, 1, (a.envs, a.steps, 21))

@@ -12,6 +12,10 @@
 #   bash bench/run_all.sh eval       # evaluation split into its parts (seed vmap, policy, physics): ~5 min
 #   bash bench/run_all.sh scale      # collection at scale: 10M point transitions in chunks to disk vs the 1M single call, 10M ant (~9.5 min)
 #   bash bench/run_all.sh ant        # ant parity (float32 matmuls), 1M ant collection, expert + oracle success
+#   bash bench/run_all.sh humanoid   # humanoid maze env steps/s (1024, 8192 worlds; medium, giant) beside the C engine on
+#                                    # one core, then MJX parity with the C engine (default and 100/50 solvers) (~8 min)
+#   bash bench/run_all.sh humanoid-expert  # the humanoid expert's PPO for HX_BUDGET s (540), resumed from runs/humanoid_expert
+#                                    # (HX_INIT; carry it), into $OUT/humanoid_expert/; HX_ARGS: more flags
 #   bash bench/run_all.sh fused      # bar 2: the frozen passes as fused kernels, alone and in the update, then a profile (~8 min)
 #   bash bench/run_all.sh train      # bar 2: TRAIN_CONFIGS beside the host loop, then a kernel profile (PROFILE_OPTIONS, e.g. foldout; default: the default program) (~4 min)
 #   bash bench/run_all.sh precision  # bfloat16's float32 ends: error at trained scale and updates/s, beside OLD's program (~7 min)
@@ -102,6 +106,23 @@ if [ "${1:-}" = ant ]; then
   run 90 bench/bench_ant.py --layouts medium --batch 1024 --walls local --ogbench-steps 1000 --steps 20 --diagnose
   run 150 bench/bench_collect.py --dataset antmaze-large-navigate --walls local --ogbench-steps 1000 --repeats 1
   run 200 bench/bench_oracle.py --layouts large giant --episodes 50
+  exit
+fi
+if [ "${1:-}" = humanoid ]; then
+  # one compile per layout x worlds (the reset: one per layout), then one per solver in the parity
+  run 330 bench/bench_humanoid.py --throughput --worlds 1024 8192 --layouts medium giant --steps 100
+  run 220 bench/bench_humanoid.py --solvers default 100/50 --steps 20 --envs 64
+  fold
+  exit
+fi
+if [ "${1:-}" = humanoid-expert ]; then
+  # the humanoid expert's PPO (python -m mjx_gcrl.expert.humanoid), resumed from HX_INIT (default
+  # runs/humanoid_expert: carry it) when that holds a run; $OUT/humanoid_expert/ comes back with
+  # humanoid_expert.npz, ppo_state.msgpack and progress.csv: copy it to runs/humanoid_expert for the next call
+  src=${HX_INIT:-runs/humanoid_expert}
+  mkdir -p "$OUT/humanoid_expert"
+  [ -f "$src/ppo_state.msgpack" ] && cp "$src"/ppo_state.msgpack "$src"/humanoid_expert.npz "$src"/progress.csv "$OUT/humanoid_expert/"
+  run 590 -m mjx_gcrl.expert.humanoid --out "$OUT/humanoid_expert" --time-budget-s "${HX_BUDGET:-540}" ${HX_ARGS:-}
   exit
 fi
 if [ "${1:-}" = scale ]; then

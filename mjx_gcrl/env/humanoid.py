@@ -191,6 +191,52 @@ def _reach(b, base=0.0):
 HUMANOID_REACH = max(_reach(c) for c in TORSO['children'])  # 1.53, from the torso's origin
 
 
+def observe(model: mjx.Model, data: mjx.Data) -> jax.Array:
+    """OGBench's 69-d observation of the state (qpos, qvel): xy (2), hinge angles (21), head
+    height (1), left hand, left foot, right hand, right foot relative to the torso in its
+    frame (12), the torso frame's z row (3), the centre-of-mass velocity (3), qvel (27).
+    Computed from qpos and qvel alone (a kinematics pass of its own), on any model that
+    holds the humanoid's bodies first (the mazes' and the open floor's)."""
+    torso = BODY_ID['torso']
+    d = mjx.com_vel(model, mjx.com_pos(model, mjx.kinematics(model, data)))
+    rot = d.xmat[torso]
+    limbs = (d.xpos[np.array([BODY_ID[n] for n in EXTREMITIES])] - d.xpos[torso]) @ rot
+    com_vel = smooth.subtree_vel(model, d)._impl.subtree_linvel[torso]  # MuJoCo's subtreelinvel sensor
+    return jnp.concatenate([data.qpos[:2], data.qpos[7:], d.xpos[BODY_ID[HEAD], 2:], limbs.reshape(-1),
+                            rot[2], com_vel, data.qvel])
+
+
+def _touching(model: mjx.Model, qpos) -> jax.Array:
+    d = make_mjx_data(model).replace(qpos=qpos)
+    c = mjx.collision(model, mjx.kinematics(model, d))._impl.contact
+    return (c.dist < 0).any()  # margins are 0: MuJoCo reports a contact where the geoms overlap
+
+
+def random_pose(model: mjx.Model, mj_model: mujoco.MjModel, key) -> mjx.Data:
+    """OGBench's humanoid reset: qpos0 (torso at z 1.5) with a random orientation (a
+    uniform [0, 1)^4 quaternion, normalised) and every hinge uniform in its range, qvel
+    0.1 N(0, 1); drawn again until no geoms overlap (3 of 4 draws pass)."""
+    qpos0 = jnp.asarray(mj_model.qpos0, jnp.float32)
+    hinge_range = jnp.asarray(mj_model.jnt_range[1:], jnp.float32)
+
+    def draw(k):
+        kq, kj, kv = jax.random.split(k, 3)
+        quat = jax.random.uniform(kq, (4,))
+        hinge = jax.random.uniform(kj, (len(hinge_range),), minval=hinge_range[:, 0], maxval=hinge_range[:, 1])
+        qpos = qpos0.at[3:7].set(quat / jnp.linalg.norm(quat)).at[7:].set(hinge)
+        return qpos, 0.1 * jax.random.normal(kv, (mj_model.nv,))
+
+    def again(c):
+        k, _, _, bad = c
+        k, sub = jax.random.split(k)
+        qpos, qvel = draw(sub)
+        return k, qpos, qvel, _touching(model, qpos)
+
+    _, qpos, qvel, _ = jax.lax.while_loop(lambda c: c[3], again,
+                                          (key, qpos0, jnp.zeros(mj_model.nv), jnp.ones((), bool)))
+    return make_mjx_data(model).replace(qpos=qpos, qvel=qvel)
+
+
 class HumanoidMazeEnv(MazeEnv):
     """OGBench's humanoid maze in MJX: the 69-d observation (xy first; see `get_obs`), action
     in [-1, 1]^21 to the 21 motors for 5 physics steps of 0.005 s; success within 0.5 of
@@ -224,7 +270,6 @@ class HumanoidMazeEnv(MazeEnv):
         if cfg.integrator != 'rk4':  # EnvConfig's default names the point's and ant's integrator
             raise ValueError('the humanoid runs OGBench\'s Euler integrator; EnvConfig.integrator does not apply')
         super().__init__(cfg, maze)
-        self._hinge_range = jnp.asarray(self.mj_model.jnt_range[1:], jnp.float32)
 
     @staticmethod
     def default_episode_length(maze: Maze) -> int:
@@ -235,17 +280,8 @@ class HumanoidMazeEnv(MazeEnv):
         return build_humanoid_spec(self.maze, self.cfg.walls, max_contacts=k).compile()
 
     def get_obs(self, data):
-        """OGBench's 69-d observation of the state (qpos, qvel): xy (2), hinge angles (21), head
-        height (1), left hand, left foot, right hand, right foot relative to the torso in
-        its frame (12), the torso frame's z row (3), the centre-of-mass velocity (3), qvel
-        (27). Computed from qpos and qvel alone (a kinematics pass of its own)."""
-        m, torso = self.model, BODY_ID['torso']
-        d = mjx.com_vel(m, mjx.com_pos(m, mjx.kinematics(m, data)))
-        rot = d.xmat[torso]
-        limbs = (d.xpos[np.array([BODY_ID[n] for n in EXTREMITIES])] - d.xpos[torso]) @ rot
-        com_vel = smooth.subtree_vel(m, d)._impl.subtree_linvel[torso]  # MuJoCo's subtreelinvel sensor
-        return jnp.concatenate([data.qpos[:2], data.qpos[7:], d.xpos[BODY_ID[HEAD], 2:], limbs.reshape(-1),
-                                rot[2], com_vel, data.qvel])
+        """OGBench's 69-d observation (see `observe`)."""
+        return observe(self.model, data)
 
     def mjx_step(self, data):
         return physics.step(self.model, data)
@@ -258,39 +294,14 @@ class HumanoidMazeEnv(MazeEnv):
         data = self._place_walls(data)
         return self._substeps(data.replace(ctrl=jnp.clip(action, -1.0, 1.0)))
 
-    def _touching(self, qpos):
-        d = make_mjx_data(self.model).replace(qpos=qpos)
-        c = mjx.collision(self.model, mjx.kinematics(self.model, d))._impl.contact
-        return (c.dist < 0).any()  # margins are 0: MuJoCo reports a contact where the geoms overlap
-
     def _init_pair(self, k_goal, k_init):
         # One vmapped draw loop, not two: its collision pass compiles once (the same draws).
         both = jax.vmap(self._init_data)(jnp.stack([k_goal, k_init]))
         return jax.tree_util.tree_map(lambda x: x[0], both), jax.tree_util.tree_map(lambda x: x[1], both)
 
     def _init_data(self, key):
-        """OGBench's humanoid reset: qpos0 (torso at z 1.5) with a random orientation (a
-        uniform [0, 1)^4 quaternion, normalised) and every hinge uniform in its range, qvel
-        0.1 N(0, 1); drawn again until no geoms overlap (3 of 4 draws pass)."""
-        qpos0 = jnp.asarray(self.mj_model.qpos0, jnp.float32)
-
-        def draw(k):
-            kq, kj, kv = jax.random.split(k, 3)
-            quat = jax.random.uniform(kq, (4,))
-            hinge = jax.random.uniform(kj, (len(self._hinge_range),), minval=self._hinge_range[:, 0],
-                                       maxval=self._hinge_range[:, 1])
-            qpos = qpos0.at[3:7].set(quat / jnp.linalg.norm(quat)).at[7:].set(hinge)
-            return qpos, 0.1 * jax.random.normal(kv, (self.mj_model.nv,))
-
-        def again(c):
-            k, _, _, bad = c
-            k, sub = jax.random.split(k)
-            qpos, qvel = draw(sub)
-            return k, qpos, qvel, self._touching(qpos)
-
-        _, qpos, qvel, _ = jax.lax.while_loop(lambda c: c[3], again,
-                                              (key, qpos0, jnp.zeros(self.mj_model.nv), jnp.ones((), bool)))
-        return make_mjx_data(self.model).replace(qpos=qpos, qvel=qvel)
+        """OGBench's humanoid reset pose (`random_pose`)."""
+        return random_pose(self.model, self.mj_model, key)
 
 
 # --- helpers for checks against the C engine (tests, bench) -------------------------------

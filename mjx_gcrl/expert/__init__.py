@@ -3,33 +3,37 @@
 An expert is a function `expert(obs, direction) -> action` that moves the body along a
 commanded unit xy direction; the collector and the oracle policy take one (`expert_for`).
 - point: the direction itself (OGBench's point mass moves along its action);
-- ant: the shipped PPO policy (`policy.cached_expert`), which sees the observation without xy;
-- humanoid: none yet (`NOT_TRAINED`): humanoid datasets cannot be collected until one is trained.
+- ant, humanoid: a PPO policy (`policy.cached_expert`) that sees the observation without xy,
+  from $MJX_GCRL_<BODY>_EXPERT or the shipped mjx_gcrl/assets/<body>_expert.npz; a body
+  whose file is missing is refused before a collection builds anything.
 
-Modules: `direction` (the open-floor training task), `ppo`, `train` (`python -m mjx_gcrl.expert`),
-`maze_finetune` (`python -m mjx_gcrl.expert.maze_finetune`), `policy` (the shipped file's loader).
+Modules: `direction` (the open-floor task), `ppo`, `train` (`python -m mjx_gcrl.expert`, the
+ant), `humanoid` (the humanoid's task, `python -m mjx_gcrl.expert.humanoid`), `maze_finetune`
+(`python -m mjx_gcrl.expert.maze_finetune`, the ant), `policy` (the weight files' loader).
 """
 
 from __future__ import annotations
 
+import os
 from typing import Callable
 
-from mjx_gcrl.expert.policy import cached_expert
+from mjx_gcrl.expert.policy import TRAIN_COMMAND, cached_expert, expert_path
 
-EXPERTS = ('point', 'ant')
-NOT_TRAINED = ('humanoid',)
-"""Bodies whose env exists but whose dataset expert does not (collection is refused up front)."""
+EXPERTS = ('point', 'ant', 'humanoid')
+LEARNED = ('ant', 'humanoid')
+"""Bodies whose expert is a trained policy file."""
 
 
 def check_expert(body: str):
     """Raise ValueError, with the reason, when `body` has no dataset expert (before a
     collection builds or writes anything)."""
-    if body in NOT_TRAINED:
-        raise ValueError(f'the {body} expert is not trained yet: {body}maze datasets need a locomotion policy '
-                         f'expert(obs, direction) -> action that walks the {body} along a commanded direction '
-                         f'(as mjx_gcrl/expert trains the ant\'s); experts exist for {", ".join(EXPERTS)}')
     if body not in EXPERTS:
         raise ValueError(f'no dataset expert for body {body!r}; available: {", ".join(EXPERTS)}')
+    if body in LEARNED and not os.path.isfile(expert_path(body)):
+        raise ValueError(f'no {body} expert at {expert_path(body)}: {body}maze datasets need a locomotion policy '
+                         f'expert(obs, direction) -> action that walks the {body} along a commanded direction; '
+                         f'train one with `{TRAIN_COMMAND[body]} --out DIR` and set MJX_GCRL_{body.upper()}_EXPERT='
+                         f'DIR/{body}_expert.npz (or copy it to {expert_path(body)})')
 
 
 def point_expert(obs, direction):
@@ -38,9 +42,9 @@ def point_expert(obs, direction):
     return direction
 
 
-def ant_expert() -> Callable:
-    """The shipped ant policy (or the file $MJX_GCRL_ANT_EXPERT names) as an expert."""
-    policy = cached_expert()
+def learned_expert(body: str) -> Callable:
+    """The policy file of `body` ($MJX_GCRL_<BODY>_EXPERT, else the shipped one) as an expert."""
+    policy = cached_expert(body)
     return lambda obs, direction: policy(obs[..., 2:], direction)
 
 
@@ -49,6 +53,4 @@ def expert_for(body: str) -> Callable:
     if body == 'point':
         return point_expert
     check_expert(body)
-    if body == 'ant':
-        return ant_expert()
-    raise AssertionError(body)  # check_expert knows every body
+    return learned_expert(body)

@@ -88,73 +88,110 @@ def _quat_mul(a, b):
                       w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
 
 
-class DirectionEnv:
-    """One ant on an open floor, commanded to walk along a direction. Pure reset/step (PPO's
-    env protocol, see mjx_gcrl/expert/ppo.py); the env resets itself when an episode ends."""
+class DirectionTask:
+    """What every body's open-floor direction task shares: the commanded direction (a new
+    one every `cfg.direction_every` steps), truncation after `cfg.episode_length` steps,
+    and the automatic reset. Pure reset/step (PPO's env protocol, see
+    mjx_gcrl/expert/ppo.py). A body supplies `init_data` (an episode's first state),
+    `physics`, `body_obs(data)` (the observation before the direction is appended),
+    `reward(prev_state, data, body_obs(data), action) -> (reward, terminated, metrics)` and
+    `metric_names`; `cfg` needs `episode_length` and `direction_every`."""
 
+    body: str
     frame_skip = 5
-    obs_dim, act_dim = OBS_DIM, ACT_DIM
+    obs_dim: int
+    act_dim: int
+    metric_names: tuple[str, ...]
 
-    def __init__(self, cfg: DirectionEnvConfig = DirectionEnvConfig()):
-        self.cfg = cfg
-        self.mj_model = build_ant_spec(maze=None, max_contacts=AntMazeEnv.mjx_max_contacts).compile()
-        # The maze ant's MJX budget unless told otherwise (None there: the model's 100 / 50).
-        self.model = put_mjx_model(
-            self.mj_model,
-            cfg.solver_iterations if cfg.solver_iterations is not None else AntMazeEnv.mjx_solver_iterations,
-            cfg.ls_iterations if cfg.ls_iterations is not None else AntMazeEnv.mjx_ls_iterations)
-        self.dt = float(self.mj_model.opt.timestep) * self.frame_skip
-        self._data0 = make_mjx_data(self.model)
-        self._qpos0 = jnp.asarray(self.mj_model.qpos0, jnp.float32)
+    def __init__(self, cfg, mj_model, model):
+        self.cfg, self.mj_model, self.model = cfg, mj_model, model
+        self.dt = float(mj_model.opt.timestep) * self.frame_skip
+        self._data0 = make_mjx_data(model)
 
-    def get_obs(self, data, direction):
-        return jnp.concatenate([data.qpos[2:], data.qvel, direction])
-
-    def physics(self, data, action):
-        """The maze ant's step (ctrl = action, then frame_skip steps of mjx_gcrl.env.physics)."""
+    def substeps(self, data, action):
+        """ctrl = action, then frame_skip physics steps (mjx_gcrl.env.physics)."""
         data = data.replace(ctrl=jnp.clip(action, -1.0, 1.0))
         with jax.default_matmul_precision('highest'):  # no TF32 on GPUs (see MazeEnv._substeps)
-            return jax.lax.fori_loop(0, self.frame_skip, lambda _, d: physics.step(self.model, d),
-                                     data)
+            return jax.lax.fori_loop(0, self.frame_skip, lambda _, d: physics.step(self.model, d), data)
+
+    def physics(self, data, action):
+        return self.substeps(data, action)
+
+    def get_obs(self, data, direction):
+        return jnp.concatenate([self.body_obs(data), direction])
+
+    def reset(self, key) -> DirState:
+        k_data, k_dir, key = jax.random.split(key, 3)
+        data = self.init_data(k_data)
+        direction = random_direction(k_dir)
+        obs = self.get_obs(data, direction)
+        zero = jnp.zeros(())
+        return DirState(data=data, obs=obs, direction=direction, key=key, t=jnp.zeros((), jnp.int32), reward=zero,
+                        terminated=jnp.zeros((), bool), truncated=jnp.zeros((), bool), final_obs=obs,
+                        metrics={k: zero for k in self.metric_names})
+
+    def step(self, s: DirState, action) -> DirState:
+        cfg = self.cfg
+        action = jnp.clip(action, -1.0, 1.0)
+        data = self.physics(s.data, action)
+        body = self.body_obs(data)
+        reward, terminated, metrics = self.reward(s, data, body, action)
+        key, k_dir, k_reset = jax.random.split(s.key, 3)
+        t = s.t + 1
+        direction = jnp.where(t % cfg.direction_every == 0, random_direction(k_dir), s.direction)
+        final_obs = jnp.concatenate([body, direction])
+        truncated = ~terminated & (t >= cfg.episode_length)
+        fresh = self.reset(k_reset)
+        done = terminated | truncated
+        pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(done, x, y), a, b)  # noqa: E731
+        data, direction, t, obs = pick((fresh.data, fresh.direction, fresh.t, fresh.obs), (data, direction, t, final_obs))
+        return DirState(data=data, obs=obs, direction=direction, key=key, t=t,
+                        reward=reward, terminated=terminated, truncated=truncated, final_obs=final_obs,
+                        metrics=metrics)
+
+
+class DirectionEnv(DirectionTask):
+    """One ant on an open floor, commanded to walk along a direction (module docstring)."""
+
+    body = 'ant'
+    obs_dim, act_dim = OBS_DIM, ACT_DIM
+    metric_names = ('speed', 'ctrl_cost')
+
+    def __init__(self, cfg: DirectionEnvConfig = DirectionEnvConfig()):
+        mj_model = build_ant_spec(maze=None, max_contacts=AntMazeEnv.mjx_max_contacts).compile()
+        # The maze ant's MJX budget unless told otherwise (None there: the model's 100 / 50).
+        model = put_mjx_model(
+            mj_model,
+            cfg.solver_iterations if cfg.solver_iterations is not None else AntMazeEnv.mjx_solver_iterations,
+            cfg.ls_iterations if cfg.ls_iterations is not None else AntMazeEnv.mjx_ls_iterations)
+        super().__init__(cfg, mj_model, model)
+        self._qpos0 = jnp.asarray(self.mj_model.qpos0, jnp.float32)
+
+    def body_obs(self, data):
+        return jnp.concatenate([data.qpos[2:], data.qvel])
 
     def healthy(self, qpos):
         z_ok = (qpos[2] >= self.cfg.min_z) & (qpos[2] <= self.cfg.max_z)
         up_z = 1.0 - 2.0 * (qpos[4] ** 2 + qpos[5] ** 2)  # world z of the torso's z axis (unit quat)
         return z_ok & (up_z > 0.0) if self.cfg.terminate_flipped else z_ok
 
-    def reset(self, key) -> DirState:
-        k_pos, k_vel, k_yaw, k_dir, key = jax.random.split(key, 5)
+    def init_data(self, key):
+        k_pos, k_vel, k_yaw = jax.random.split(key, 3)
         m = self.mj_model
         qpos = self._qpos0 + jax.random.uniform(k_pos, (m.nq,), minval=-0.1, maxval=0.1)
         if self.cfg.random_heading:
-            yaw = jax.random.uniform(k_yaw, (), minval=0.0, maxval=2 * jnp.pi)
-            q = _quat_mul(jnp.stack([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)]), qpos[3:7])
-            qpos = qpos.at[3:7].set(q / jnp.linalg.norm(q))
-        data = self._data0.replace(qpos=qpos, qvel=0.1 * jax.random.normal(k_vel, (m.nv,)))
-        direction = random_direction(k_dir)
-        obs = self.get_obs(data, direction)
-        zero = jnp.zeros(())
-        return DirState(data=data, obs=obs, direction=direction, key=key, t=jnp.zeros((), jnp.int32), reward=zero,
-                        terminated=jnp.zeros((), bool), truncated=jnp.zeros((), bool), final_obs=obs,
-                        metrics=dict(speed=zero, ctrl_cost=zero))
+            qpos = qpos.at[3:7].set(with_yaw(qpos[3:7], jax.random.uniform(k_yaw, (), maxval=2 * jnp.pi)))
+        return self._data0.replace(qpos=qpos, qvel=0.1 * jax.random.normal(k_vel, (m.nv,)))
 
-    def step(self, s: DirState, action) -> DirState:
+    def reward(self, s: DirState, data, body_obs, action):
         cfg = self.cfg
-        action = jnp.clip(action, -1.0, 1.0)
-        data = self.physics(s.data, action)
         speed = jnp.dot(data.qpos[:2] - s.data.qpos[:2], s.direction) / self.dt
         healthy = self.healthy(data.qpos)
         ctrl = cfg.ctrl_cost * jnp.sum(action ** 2)
-        reward = speed + cfg.healthy_reward * healthy - ctrl
-        key, k_dir, k_reset = jax.random.split(s.key, 3)
-        t = s.t + 1
-        direction = jnp.where(t % cfg.direction_every == 0, random_direction(k_dir), s.direction)
-        final_obs = self.get_obs(data, direction)
-        terminated, truncated = ~healthy, healthy & (t >= cfg.episode_length)
-        fresh = self.reset(k_reset)
-        done = terminated | truncated
-        pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(done, x, y), a, b)  # noqa: E731
-        data, direction, t = pick((fresh.data, fresh.direction, fresh.t), (data, direction, t))
-        return DirState(data=data, obs=self.get_obs(data, direction), direction=direction, key=key, t=t,
-                        reward=reward, terminated=terminated, truncated=truncated, final_obs=final_obs,
-                        metrics=dict(speed=speed, ctrl_cost=ctrl))
+        return speed + cfg.healthy_reward * healthy - ctrl, ~healthy, dict(speed=speed, ctrl_cost=ctrl)
+
+
+def with_yaw(quat, yaw):
+    """`quat` turned by `yaw` about the world z axis (normalised)."""
+    q = _quat_mul(jnp.stack([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)]), quat)
+    return q / jnp.linalg.norm(q)

@@ -1,8 +1,10 @@
-"""Train the ant's direction-following expert with PPO on the open-floor MJX env.
+"""Train a direction-following expert with PPO on an open-floor MJX env.
 
-`python -m mjx_gcrl.expert --out DIR [--time-budget-s S]` writes DIR/ant_expert.npz
-(the policy: weights, observation statistics and a JSON card) every `save_every_s` and at
-the end, DIR/ppo_state.msgpack (to resume), DIR/progress.csv, all by write-then-rename.
+`python -m mjx_gcrl.expert --out DIR [--time-budget-s S]` trains the ant's; it writes
+DIR/ant_expert.npz (the policy: weights, observation statistics and a JSON card) every
+`save_every_s` and at the end, DIR/ppo_state.msgpack (to resume), DIR/progress.csv, all
+atomically. `train(cfg, env)` runs any body's task (`python -m mjx_gcrl.expert.humanoid`
+is the humanoid's); the policy file is DIR/<body>_expert.npz.
 """
 
 from __future__ import annotations
@@ -50,9 +52,10 @@ class ExpertTrainConfig:
 
 def _card(cfg: ExpertTrainConfig, env, env_steps: int, iteration: int, metrics: dict) -> dict:
     opt = env.mj_model.opt
-    return dict(policy_hidden=list(cfg.ppo.policy_hidden), min_std=cfg.ppo.min_std,
+    return dict(body=env.body, obs_dim=env.obs_dim, act_dim=env.act_dim,
+                policy_hidden=list(cfg.ppo.policy_hidden), min_std=cfg.ppo.min_std,
                 solver=dict(iterations=int(opt.iterations), ls_iterations=int(opt.ls_iterations)),
-                normalize_obs=cfg.ppo.normalize_obs, obs='concat(qpos[2:], qvel, direction)',
+                normalize_obs=cfg.ppo.normalize_obs, obs=getattr(env, 'obs_desc', 'concat(qpos[2:], qvel, direction)'),
                 env_steps=env_steps, iteration=iteration, train_speed=metrics.get('env/speed'),
                 env=dataclasses.asdict(cfg.env), ppo=dataclasses.asdict(cfg.ppo), seed=cfg.seed)
 
@@ -62,8 +65,9 @@ def _resume_blob(ts):
 
 
 def write_run(out: str, blob: dict, card: dict) -> None:
-    """OUT/ant_expert.npz (the policy of `blob`) and OUT/ppo_state.msgpack (all of it), atomically."""
-    save_expert(os.path.join(out, 'ant_expert.npz'), blob['params']['policy'], blob['norm'], card)
+    """OUT/<body>_expert.npz (the policy of `blob`; body from the card, default the ant) and
+    OUT/ppo_state.msgpack (all of it), atomically."""
+    save_expert(os.path.join(out, f'{card.get("body", "ant")}_expert.npz'), blob['params']['policy'], blob['norm'], card)
     atomic_write(os.path.join(out, 'ppo_state.msgpack'), serialization.to_bytes(blob))
 
 
@@ -81,11 +85,13 @@ def log_progress(csv_path: str, row: dict, header: list | None, log=print, echo:
     return header
 
 
-def train(cfg: ExpertTrainConfig, log=print) -> dict:
-    """Run PPO; returns the last chunk's metrics. Safe to interrupt at any point."""
+def train(cfg: ExpertTrainConfig, env=None, log=print) -> dict:
+    """Run PPO on `env` (default: the ant's `DirectionEnv(cfg.env)`); returns the last
+    chunk's metrics. Safe to interrupt at any point."""
     t_start = time.perf_counter()
     os.makedirs(cfg.out, exist_ok=True)
-    env = DirectionEnv(cfg.env)
+    env = env if env is not None else DirectionEnv(cfg.env)
+    expert_file = os.path.join(cfg.out, f'{env.body}_expert.npz')
     ppo = PPO(env, cfg.ppo)
     ts = ppo.init(jax.random.PRNGKey(cfg.seed))
     state_path = os.path.join(cfg.out, 'ppo_state.msgpack')
@@ -126,7 +132,7 @@ def train(cfg: ExpertTrainConfig, log=print) -> dict:
             save()
             last_save = time.perf_counter()
     save()
-    log(f'wrote {os.path.join(cfg.out, "ant_expert.npz")} after {int(ts.iteration) * per_iter:,} env steps '
+    log(f'wrote {expert_file} after {int(ts.iteration) * per_iter:,} env steps '
         f'in {time.perf_counter() - t_start:.0f} s')
     return metrics
 

@@ -1,0 +1,160 @@
+"""The humanoid's expert: its reward against dm_control's tolerance by hand, the open-floor
+direction task's starts and steps, a PPO run written / resumed / loaded, the refusal to
+collect without a policy file, and a tiny humanoidmaze dataset collected with the trained
+file, loaded by ogbench and trained on.
+
+One small env (a 4-state lying pool) serves the env checks; the PPO run is 4 envs x 4 steps."""
+
+import dataclasses
+import json
+import math
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_gcrl.expert import humanoid as hx
+from mjx_gcrl.expert import policy as expert_policy
+from mjx_gcrl.expert.ppo import PPOConfig
+
+TINY = hx.HumanoidDirectionConfig(reset_pool=4, direction_every=3, episode_length=5, standing_frac=0.5)
+
+
+def test_tolerance_by_hand():
+    x = jnp.array([2.0, 1.0, 0.5, 0.0, -1.0])
+    # inside [1, 3] -> 1; one margin (0.5) below -> value_at_margin; two below -> gaussian 0.1^4
+    np.testing.assert_allclose(hx.tolerance(x, 1.0, 3.0, 0.5), [1.0, 1.0, 0.1, 0.1 ** 4, 0.1 ** 16], rtol=1e-5)
+    np.testing.assert_allclose(hx.tolerance(x, 1.0, 3.0, 2.0, 'linear', 0.0), [1.0, 1.0, 0.75, 0.5, 0.0], rtol=1e-6)
+    np.testing.assert_allclose(hx.tolerance(x, 0.0, 0.0, 1.0, 'quadratic', 0.0), [0.0, 0.0, 0.75, 1.0, 0.0], rtol=1e-6)
+    with pytest.raises(ValueError, match='unknown sigmoid'):
+        hx.tolerance(x, 0.0, 1.0, 1.0, 'cubic')
+
+
+def test_walk_reward_by_hand():
+    cfg = hx.HumanoidDirectionConfig(target_speed=1.5)
+    a = jnp.zeros(21).at[0].set(0.5)  # control tolerance mean: (20 + 0.75) / 21
+    r, terms = hx.walk_reward(jnp.float32(1.5), jnp.float32(1.0), a, jnp.float32(0.75), cfg)
+    control = (4 + 20.75 / 21) / 5
+    np.testing.assert_allclose(terms['move'], (5 * 0.5 + 1) / 6, rtol=1e-6)
+    np.testing.assert_allclose(r, control * (5 * 0.5 + 1) / 6, rtol=1e-6)
+    # lying (head at 0.3, 3.14 margins below 1.4; torso on its side, up_z 0): ~0 whatever the speed
+    r_lying, t = hx.walk_reward(jnp.float32(0.3), jnp.float32(0.0), jnp.zeros(21), jnp.float32(3.0), cfg)
+    np.testing.assert_allclose(t['standing'], math.exp(-0.5 * (1.1 / 0.35) ** 2 * -2 * math.log(0.1)), rtol=1e-4)
+    np.testing.assert_allclose(t['upright'], 1 - 0.9 / 1.9, rtol=1e-6)
+    assert float(r_lying) < 1e-4
+    # walking backwards at full speed earns the standing still reward, no more
+    r_back, _ = hx.walk_reward(jnp.float32(1.5), jnp.float32(1.0), jnp.zeros(21), jnp.float32(-1.5), cfg)
+    np.testing.assert_allclose(r_back, 1 / 6, rtol=1e-6)
+
+
+@pytest.fixture(scope='module')
+def env():
+    return hx.HumanoidDirectionEnv(TINY, pool_batch=4)
+
+
+def test_starts_lying_or_upright_and_steps(env):
+    # the lying pool is the maze reset: after 40 random actions every humanoid is on the floor
+    heads = jax.vmap(lambda q, v: env.get_obs(env._data0.replace(qpos=q, qvel=v), jnp.zeros(2)))(
+        env.pool_qpos, env.pool_qvel)[:, hx.HEAD_Z]
+    assert heads.shape == (4,) and float(heads.max()) < 1.0, heads
+    n = 16
+    reset = jax.jit(jax.vmap(env.reset))
+    s = reset(jax.random.split(jax.random.PRNGKey(0), n))
+    assert s.obs.shape == (n, 69) and env.obs_dim == 69 and env.act_dim == 21
+    np.testing.assert_allclose(jnp.linalg.norm(s.obs[:, -2:], axis=1), 1.0, rtol=1e-5)
+    up = s.obs[:, hx.HEAD_Z] > 1.5
+    assert 3 <= int(up.sum()) <= 13, s.obs[:, hx.HEAD_Z]  # standing_frac 0.5 of 16
+    np.testing.assert_allclose(s.obs[up][:, hx.UP_Z], 1.0, atol=1e-5)  # upright starts: torso z axis up
+    step = jax.jit(jax.vmap(env.step))
+    rows = []
+    for _ in range(6):
+        prev = s
+        s = step(s, jnp.zeros((n, 21)))
+        rows.append((prev, s))
+    for t, (prev, s1) in enumerate(rows, start=1):
+        assert bool((s1.reward >= 0).all() & (s1.reward <= 1).all())
+        assert not bool(s1.terminated.any())
+        assert bool((s1.truncated == (t == TINY.episode_length)).all())
+        if t < TINY.episode_length:  # speed = torso displacement along the command / 0.025 s
+            disp = jnp.sum((s1.data.qpos[:, :2] - prev.data.qpos[:, :2]) * prev.direction, axis=1) / 0.025
+            np.testing.assert_allclose(s1.metrics['speed'], disp, rtol=1e-4, atol=1e-4)
+            changed = ~jnp.all(jnp.isclose(s1.direction, prev.direction), axis=1)
+            assert bool((changed == (t % TINY.direction_every == 0)).all()), t
+    # standing still upright: ~1/6 (the move term's floor); lying: ~0
+    first = rows[0][1]
+    assert float(first.reward[up].mean()) > 0.12 and float(first.reward[~up].max()) < 0.05
+
+
+@pytest.fixture(scope='module')
+def expert_dir(env, tmp_path_factory):
+    out = str(tmp_path_factory.mktemp('humanoid_expert'))
+    cfg = hx.HumanoidExpertConfig(out=out, env_steps=2 * 16, chunk_iterations=1, save_every_s=0.0,
+                                  env=TINY, ppo=PPOConfig(num_envs=4, unroll_length=4, num_minibatches=2,
+                                                          update_epochs=1, policy_hidden=(16,), value_hidden=(16,)))
+    first = hx.train(cfg, env, log=lambda *_: None)
+    with open(os.path.join(out, 'progress.csv')) as f:
+        assert len(f.read().splitlines()) == 3  # header + 2 iterations
+    # a second run with the same --out resumes: one more iteration, not three from scratch
+    again = hx.train(dataclasses.replace(cfg, env_steps=3 * 16), env, log=lambda *_: None)
+    with open(os.path.join(out, 'progress.csv')) as f:
+        lines = f.read().splitlines()
+    assert [int(r.split(',')[0]) for r in lines[1:]] == [1, 2, 3]
+    assert np.isfinite(first['policy_loss']) and np.isfinite(again['value_loss'])
+    return out
+
+
+def test_trained_file_loads_as_the_humanoid_expert(expert_dir):
+    path = os.path.join(expert_dir, 'humanoid_expert.npz')
+    with np.load(path) as f:
+        card = json.loads(str(f['card']))
+    assert (card['body'], card['obs_dim'], card['act_dim'], card['iteration']) == ('humanoid', 69, 21, 3)
+    assert card['solver'] == dict(iterations=8, ls_iterations=4)
+    policy = expert_policy.load_expert(path, body='humanoid')
+    a = jax.jit(policy)(jnp.ones((3, 67)), jnp.array([[1.0, 0.0]] * 3))
+    assert a.shape == (3, 21) and float(jnp.abs(a).max()) <= 1.0
+    with pytest.raises(ValueError, match='is a humanoid expert, not a ant one'):
+        expert_policy.load_expert(path, body='ant')
+
+
+def test_collection_is_refused_without_a_humanoid_expert(tmp_path, monkeypatch):
+    from mjx_gcrl import collect_run
+    from mjx_gcrl.expert import check_expert
+    missing = str(tmp_path / 'none.npz')
+    monkeypatch.setenv('MJX_GCRL_HUMANOID_EXPERT', missing)
+    with pytest.raises(ValueError, match=r'no humanoid expert at .*none\.npz.*python -m mjx_gcrl\.expert\.humanoid'):
+        check_expert('humanoid')
+    with pytest.raises(ValueError, match='no humanoid expert'):
+        collect_run.write_dataset('humanoidmaze-tiny-navigate', str(tmp_path / 'ds'), num_episodes=2,
+                                  log=lambda *_: None)
+    assert not os.path.exists(tmp_path / 'ds') or not os.listdir(tmp_path / 'ds')
+
+
+@pytest.mark.slow  # a humanoid maze collection and a training run compile for minutes on a CPU
+def test_tiny_humanoidmaze_collects_loads_and_trains(expert_dir, tmp_path, monkeypatch):
+    from mjx_gcrl import collect, collect_run, datafiles
+    monkeypatch.setenv('MJX_GCRL_HUMANOID_EXPERT', os.path.join(expert_dir, 'humanoid_expert.npz'))
+    name = 'humanoidmaze-tiny-navigate'
+    recipe = dataclasses.replace(collect.load_recipe(name), episode_steps=21)
+    card = collect_run.write_dataset(name, str(tmp_path), num_episodes=8, recipe=recipe, log=lambda *_: None)
+    assert card['solver'] == dict(iterations=8, ls_iterations=4)
+    stem = os.path.join(str(tmp_path), f'{name}-v0')
+    raw = datafiles.load_npz(stem + '.npz')
+    assert raw['observations'].shape == (8 * 21, 69) and raw['actions'].shape == (8 * 21, 21)
+    assert raw['qpos'].shape == (8 * 21, 28) and raw['terminals'].sum() == 8
+    assert np.abs(raw['actions']).max() <= 1.0 and np.isfinite(raw['observations']).all()
+    np.testing.assert_allclose(raw['observations'][:, :2], raw['qpos'][:, :2], rtol=1e-6)
+    ogbench_utils = pytest.importorskip('ogbench.utils')
+    ds = ogbench_utils.load_dataset(stem + '.npz', add_info=True)
+    assert ds['observations'].shape == (8 * 20, 69)
+    from mjx_gcrl import runner
+    from mjx_gcrl.config import TrainConfig
+    run = str(tmp_path / 'run')
+    runner.train_run(TrainConfig(env=name, agent='pi-hiql', dataset_dir=str(tmp_path), run_dir=run, batch_size=16,
+                                       hidden_dims=(16, 16), train_steps=4, log_interval=2, eval_interval=4,
+                                       eval_episodes=1, eval_episode_length=5, progress=False), log=lambda *_: None)
+    with open(os.path.join(run, 'metrics.csv')) as f:
+        assert len(f.read().splitlines()) == 3  # header + 2 chunks
+    with open(os.path.join(run, 'summary.json')) as f:
+        assert json.load(f)['dataset'] == name
