@@ -1,5 +1,5 @@
 """The dataset expert alone, steered by the BFS oracle, on each layout's 5 evaluation tasks:
-success rate and mean steps, N episodes per task, OGBench's 1000-step episodes, one batched
+success rate and mean steps, N episodes per task, OGBench's episode lengths, one batched
 MJX rollout per layout (mjx_gcrl.evaluate with evaluate.oracle_policy). For the ant this is
 the trained direction-following expert (mjx_gcrl/assets/ant_expert.npz) with the BFS
 subgoal's direction as its command; the bar is >= 90% on antmaze-large and -giant.
@@ -46,10 +46,11 @@ def ogbench_rollouts(body, layout, episodes, length, policy):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument('--body', default='ant', choices=['point', 'ant'])
+    p.add_argument('--body', default='ant', choices=['point', 'ant', 'humanoid'])
     p.add_argument('--layouts', nargs='+', default=['large', 'giant'])
     p.add_argument('--episodes', type=int, default=50, help='episodes per task')
-    p.add_argument('--episode-length', type=int, default=1000)
+    p.add_argument('--episode-length', type=int, default=None,
+                   help="episode length (default: the env's; OGBench: 1000, humanoid 2000, giant humanoid 4000)")
     p.add_argument('--noise', type=float, default=0.0, help='Gaussian action noise (the datasets use 0.2)')
     p.add_argument('--engine', default='mjx', choices=['mjx', 'ogbench'],
                    help="mjx: one batched MJX rollout; ogbench: the ogbench env stepped on the CPU (deterministic)")
@@ -57,6 +58,7 @@ def main():
     rows = []
     for layout in a.layouts:
         env = make_env(EnvConfig(body=a.body, maze=layout, episode_length=a.episode_length))
+        length = env.cfg.episode_length
         run = evaluate.make_evaluate(env, a.episodes)
         oracle = evaluate.oracle_policy(env)
 
@@ -66,12 +68,12 @@ def main():
 
         if a.engine == 'ogbench':
             t0 = time.perf_counter()
-            out = ogbench_rollouts(a.body, layout, a.episodes, a.episode_length,
+            out = ogbench_rollouts(a.body, layout, a.episodes, length,
                                    lambda o, g: oracle(o, g, jax.random.PRNGKey(0)))
             secs = time.perf_counter() - t0
         else:
             fn = jax.jit(lambda key: run(policy, key))
-            first, best, out = timed(fn, jax.random.PRNGKey(0), repeats=0 if a.body == 'ant' else 1)
+            first, best, out = timed(fn, jax.random.PRNGKey(0), repeats=0 if a.body != 'point' else 1)
             secs = best if np.isfinite(best) else first
             out = jax.device_get(out)
         per_task = ' '.join(f'{100 * x:.0f}' for x in out['per_task'])
@@ -79,7 +81,7 @@ def main():
         rows.append([f'{a.body}maze-{layout}', f'{100 * float(out["success"]):.1f}', per_task, steps,
                      env.num_tasks * a.episodes, f'{secs:.1f}'])
         print(rows[-1], flush=True)
-    table(f'{a.body} expert + BFS oracle ({a.engine}), {a.episodes} episodes x 5 tasks x {a.episode_length} steps, '
+    table(f'{a.body} expert + BFS oracle ({a.engine}), {a.episodes} episodes x 5 tasks x {a.episode_length or "default"} steps, '
           f'noise {a.noise}, on {jax.devices()[0].device_kind}',
           ['env', 'success %', 'per task %', 'mean steps per task', 'episodes', 'seconds (compile incl.)'],
           rows, 'bench_oracle.md')

@@ -1,7 +1,7 @@
 """The humanoid's expert: its reward against dm_control's tolerance by hand, the open-floor
-direction task's starts and steps, a PPO run written / resumed / loaded, the refusal to
-collect without a policy file, and a tiny humanoidmaze dataset collected with the trained
-file, loaded by ogbench and trained on.
+direction task's starts and steps, the maze fine-tune's oracle commands, a PPO run written /
+resumed / loaded, the refusal to collect without a policy file, and a tiny humanoidmaze
+dataset collected with the trained file, loaded by ogbench and trained on.
 
 One small env (a 4-state lying pool) serves the env checks; the PPO run is 4 envs x 4 steps."""
 
@@ -85,6 +85,46 @@ def test_starts_lying_or_upright_and_steps(env):
     # standing still upright: ~1/6 (the move term's floor); lying: ~0
     first = rows[0][1]
     assert float(first.reward[up].mean()) > 0.12 and float(first.reward[~up].max()) < 0.05
+
+
+def test_maze_task_commands_like_the_collector():
+    """The maze fine-tune's starts (free cells), goals (vertex cells, a new one once reached)
+    and command (towards the BFS oracle's subgoal: a neighbour cell one step nearer the goal,
+    or the goal itself in its cell), checked against the maze's BFS table, no physics."""
+    import types
+
+    from mjx_gcrl.env import mazes
+    task = hx.HumanoidMazeTask(TINY, 'tiny', pool_batch=4)
+    t = task.tables
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(0), 3)
+    data = jax.jit(jax.vmap(task.init_data))(jax.random.split(k1, 64))
+    direction, goal = jax.jit(jax.vmap(task.first_command))(data, jax.random.split(k2, 64))
+    xy, cell, goal_cell = (np.asarray(data.qpos[:, :2]), np.asarray(mazes.cell_of(t, data.qpos[:, :2])),
+                           np.asarray(mazes.cell_of(t, goal)))
+    assert (cell >= 0).all() and np.asarray(t.vertex)[goal_cell].all()
+    assert len(set(cell.tolist())) > 3 and len(set(goal_cell.tolist())) > 2
+    dist, free_xy = np.asarray(t.dist), np.asarray(t.free_xy)
+    for i in range(64):
+        d = np.asarray(direction[i])
+        assert abs(np.linalg.norm(d) - 1) < 1e-4
+        if cell[i] == goal_cell[i]:
+            to_goal = np.asarray(goal[i]) - xy[i]
+            assert d @ to_goal / np.linalg.norm(to_goal) > 0.999
+            continue
+        # the free neighbour cell the command points at is one BFS step nearer the goal
+        near = [c for c in range(len(free_xy)) if np.abs(free_xy[c] - free_xy[cell[i]]).sum() == mazes.MAZE_UNIT]
+        cos = [d @ (free_xy[c] - xy[i]) / np.linalg.norm(free_xy[c] - xy[i]) for c in near]
+        target = near[int(np.argmax(cos))]
+        assert max(cos) > 0.999 and dist[target, goal_cell[i]] == dist[cell[i], goal_cell[i]] - 1, i
+    # a new goal once within the success radius (0.5), the same one otherwise
+    at_goal = data.replace(qpos=data.qpos.at[:, :2].set(goal + 0.3))
+    nxt = jax.jit(jax.vmap(lambda g, d, k: task.next_command(types.SimpleNamespace(goal=g), d, 1, k)))
+    _, same = nxt(goal, data, jax.random.split(k3, 64))
+    _, new = nxt(goal, at_goal, jax.random.split(k3, 64))
+    away = np.linalg.norm(xy - np.asarray(goal), axis=1) > 0.5
+    assert away.sum() > 50
+    np.testing.assert_array_equal(np.asarray(same)[away], np.asarray(goal)[away])
+    assert (np.linalg.norm(np.asarray(new) - np.asarray(goal), axis=1) > 0).all()
 
 
 @pytest.fixture(scope='module')

@@ -74,6 +74,7 @@ class DirState:
     truncated: jax.Array
     final_obs: jax.Array   # observation reached by the last step, before an automatic reset
     metrics: dict
+    goal: jax.Array        # the goal xy of tasks that have one (a maze's), else zeros
 
 
 def random_direction(key):
@@ -95,7 +96,8 @@ class DirectionTask:
     mjx_gcrl/expert/ppo.py). A body supplies `init_data` (an episode's first state),
     `physics`, `body_obs(data)` (the observation before the direction is appended),
     `reward(prev_state, data, body_obs(data), action) -> (reward, terminated, metrics)` and
-    `metric_names`; `cfg` needs `episode_length` and `direction_every`."""
+    `metric_names`; `cfg` needs `episode_length` and `direction_every`. A task with goals
+    overrides `first_command` and `next_command` (the direction, and the goal)."""
 
     body: str
     frame_skip = 5
@@ -120,15 +122,24 @@ class DirectionTask:
     def get_obs(self, data, direction):
         return jnp.concatenate([self.body_obs(data), direction])
 
+    def first_command(self, data, key):
+        """(direction, goal) of a fresh episode: a uniform direction, no goal."""
+        return random_direction(key), jnp.zeros(2)
+
+    def next_command(self, s: DirState, data, t, key):
+        """(direction, goal) after a step to `data` at episode step `t`: a new uniform
+        direction every `cfg.direction_every` steps."""
+        return jnp.where(t % self.cfg.direction_every == 0, random_direction(key), s.direction), s.goal
+
     def reset(self, key) -> DirState:
         k_data, k_dir, key = jax.random.split(key, 3)
         data = self.init_data(k_data)
-        direction = random_direction(k_dir)
+        direction, goal = self.first_command(data, k_dir)
         obs = self.get_obs(data, direction)
         zero = jnp.zeros(())
         return DirState(data=data, obs=obs, direction=direction, key=key, t=jnp.zeros((), jnp.int32), reward=zero,
                         terminated=jnp.zeros((), bool), truncated=jnp.zeros((), bool), final_obs=obs,
-                        metrics={k: zero for k in self.metric_names})
+                        metrics={k: zero for k in self.metric_names}, goal=goal)
 
     def step(self, s: DirState, action) -> DirState:
         cfg = self.cfg
@@ -138,16 +149,17 @@ class DirectionTask:
         reward, terminated, metrics = self.reward(s, data, body, action)
         key, k_dir, k_reset = jax.random.split(s.key, 3)
         t = s.t + 1
-        direction = jnp.where(t % cfg.direction_every == 0, random_direction(k_dir), s.direction)
+        direction, goal = self.next_command(s, data, t, k_dir)
         final_obs = jnp.concatenate([body, direction])
         truncated = ~terminated & (t >= cfg.episode_length)
         fresh = self.reset(k_reset)
         done = terminated | truncated
         pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(done, x, y), a, b)  # noqa: E731
-        data, direction, t, obs = pick((fresh.data, fresh.direction, fresh.t, fresh.obs), (data, direction, t, final_obs))
+        data, direction, t, obs, goal = pick((fresh.data, fresh.direction, fresh.t, fresh.obs, fresh.goal),
+                                             (data, direction, t, final_obs, goal))
         return DirState(data=data, obs=obs, direction=direction, key=key, t=t,
                         reward=reward, terminated=terminated, truncated=truncated, final_obs=final_obs,
-                        metrics=metrics)
+                        metrics=metrics, goal=goal)
 
 
 class DirectionEnv(DirectionTask):

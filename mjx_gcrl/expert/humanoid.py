@@ -1,6 +1,8 @@
-"""The humanoid's direction-following expert: its open-floor task, and its PPO run.
+"""The humanoid's direction-following expert: its open-floor task, the maze fine-tune, and
+the PPO run of either.
 
-  python -m mjx_gcrl.expert.humanoid --out DIR [--time-budget-s S]
+  python -m mjx_gcrl.expert.humanoid --out DIR [--time-budget-s S]          # open floor
+  python -m mjx_gcrl.expert.humanoid --maze giant --init DIR --out DIR2     # then in a maze
 
 writes DIR/humanoid_expert.npz (the policy the humanoidmaze collector drives),
 DIR/ppo_state.msgpack (to resume: a second run with the same --out continues it, which is
@@ -39,8 +41,9 @@ import jax
 import jax.numpy as jnp
 
 from mjx_gcrl.env import humanoid as body
+from mjx_gcrl.env import mazes
 from mjx_gcrl.env.humanoid import HumanoidMazeEnv, build_humanoid_spec
-from mjx_gcrl.env.maze import put_mjx_model
+from mjx_gcrl.env.maze import EnvConfig, put_mjx_model
 from mjx_gcrl.expert.direction import DirectionTask, DirState, with_yaw
 from mjx_gcrl.expert.ppo import PPOConfig
 from mjx_gcrl.expert.train import ExpertTrainConfig, train
@@ -163,6 +166,61 @@ class HumanoidDirectionEnv(DirectionTask):
                                                  **terms)
 
 
+class HumanoidMazeTask(HumanoidDirectionEnv):
+    """The maze fine-tune: the same task in a maze (the maze env's model and physics, walls
+    placed around the torso's cell), commanded by the BFS oracle as the navigate collector
+    commands it: each episode starts in a uniform free cell (OGBench's start noise) with a
+    uniform vertex-cell goal, a new one whenever the torso comes within the success radius;
+    the command is the unit direction to the oracle's subgoal (the goal itself in its cell).
+    Starts, reward and metrics as on the open floor (the lying pool is made there), plus
+    `goals`: goals reached per step."""
+
+    metric_names = HumanoidDirectionEnv.metric_names + ('goals',)
+
+    def __init__(self, cfg: HumanoidDirectionConfig, maze: str, pool_batch: int | None = None):
+        floor = HumanoidDirectionEnv(cfg, pool_batch)
+        self.maze_env = HumanoidMazeEnv(EnvConfig(body='humanoid', maze=maze, solver_iterations=cfg.solver_iterations,
+                                                  ls_iterations=cfg.ls_iterations))
+        DirectionTask.__init__(self, cfg, self.maze_env.mj_model, self.maze_env.model)
+        self._qpos0 = floor._qpos0
+        self.pool_qpos, self.pool_qvel = floor.pool_qpos, floor.pool_qvel
+        self.tables = self.maze_env.tables
+
+    def physics(self, data, action):
+        return self.maze_env.physics(data, action)
+
+    def init_data(self, key):
+        k_pose, k_cell, k_noise = jax.random.split(key, 3)
+        data = super().init_data(k_pose)
+        cell = jax.random.randint(k_cell, (), 0, self.tables.free_xy.shape[0])
+        return self.maze_env.set_xy(data, self.maze_env.noise_xy(k_noise, self.tables.free_xy[cell]))
+
+    def _goal(self, key):
+        k_cell, k_noise = jax.random.split(key)
+        cell = jax.random.categorical(k_cell, jnp.where(self.tables.vertex, 0.0, -jnp.inf))
+        return self.maze_env.noise_xy(k_noise, self.tables.free_xy[cell])
+
+    def _oracle(self, xy, goal):
+        goal_cell = jnp.maximum(mazes.cell_of(self.tables, goal), 0)
+        sub = jnp.where(mazes.cell_of(self.tables, xy) == goal_cell, goal, mazes.oracle_subgoal(self.tables, xy, goal_cell))
+        return (sub - xy) / (jnp.linalg.norm(sub - xy) + 1e-6)
+
+    def first_command(self, data, key):
+        goal = self._goal(key)
+        return self._oracle(data.qpos[:2], goal), goal
+
+    def next_command(self, s: DirState, data, t, key):
+        xy = data.qpos[:2]
+        reached = jnp.linalg.norm(xy - s.goal) <= self.maze_env.success_radius
+        goal = jnp.where(reached, self._goal(key), s.goal)
+        return self._oracle(xy, goal), goal
+
+    def reward(self, s: DirState, data, obs, action):
+        reward, terminated, metrics = super().reward(s, data, obs, action)
+        reached = jnp.linalg.norm(data.qpos[:2] - s.goal) <= self.maze_env.success_radius
+        return reward, terminated, dict(metrics, goals=reached.astype(jnp.float32))
+
+
 @dataclasses.dataclass(frozen=True)
 class HumanoidExpertConfig(ExpertTrainConfig):
     """Train the humanoid's direction-following expert with PPO on the open-floor MJX env."""
@@ -174,6 +232,16 @@ class HumanoidExpertConfig(ExpertTrainConfig):
     ppo: PPOConfig = PPOConfig(num_envs=8192, unroll_length=20, num_minibatches=16, discount=0.98,
                                entropy_coef=1e-3, policy_hidden=(256, 256), value_hidden=(512, 256, 256))
     """PPO hyperparameters (a 40 Hz body: a longer unroll and horizon than the ant's)."""
+    maze: str | None = None
+    """None: the open floor. A layout (e.g. giant): the maze fine-tune (`HumanoidMazeTask`),
+    usually with --init naming the open-floor run."""
+
+
+def make_task(cfg: HumanoidExpertConfig, pool_batch: int | None = None) -> HumanoidDirectionEnv:
+    """The open-floor task, or the maze fine-tune when `cfg.maze` names a layout."""
+    if cfg.maze is None:
+        return HumanoidDirectionEnv(cfg.env, pool_batch)
+    return HumanoidMazeTask(cfg.env, cfg.maze, pool_batch)
 
 
 def main(argv=None):
@@ -181,7 +249,7 @@ def main(argv=None):
 
     cfg = tyro.cli(HumanoidExpertConfig, args=argv)
     try:
-        train(cfg, HumanoidDirectionEnv(cfg.env), log=lambda s: print(s, flush=True))
+        train(cfg, make_task(cfg), log=lambda s: print(s, flush=True))
     except ValueError as e:
         sys.exit(f'error: {e}')
 

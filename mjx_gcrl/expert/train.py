@@ -44,6 +44,9 @@ class ExpertTrainConfig:
     """Write the policy and the resume state at least this often."""
     resume: bool = True
     """Continue from OUT/ppo_state.msgpack when it exists (the envs restart from fresh resets)."""
+    init: str | None = None
+    """Start from this directory's ppo_state.msgpack (networks, optimiser, observation
+    statistics) when OUT holds no run yet: e.g. the open-floor run, for a maze fine-tune."""
     env: DirectionEnvConfig = DirectionEnvConfig()
     """The task."""
     ppo: PPOConfig = PPOConfig()
@@ -95,11 +98,23 @@ def train(cfg: ExpertTrainConfig, env=None, log=print) -> dict:
     ppo = PPO(env, cfg.ppo)
     ts = ppo.init(jax.random.PRNGKey(cfg.seed))
     state_path = os.path.join(cfg.out, 'ppo_state.msgpack')
-    if cfg.resume and os.path.isfile(state_path):
-        with open(state_path, 'rb') as f:
-            blob = serialization.from_bytes(_resume_blob(ts), f.read())
+    start = state_path if cfg.resume and os.path.isfile(state_path) else None
+    if start is None and cfg.init:
+        start = os.path.join(cfg.init, 'ppo_state.msgpack')
+        if not os.path.isfile(start):
+            raise ValueError(f'--init {cfg.init}: no ppo_state.msgpack there')
+    if start is not None:
+        with open(start, 'rb') as f:
+            try:
+                blob = serialization.from_bytes(_resume_blob(ts), f.read())
+            except (ValueError, KeyError, TypeError) as e:
+                raise ValueError(f'{start} does not fit this run (other networks or another body?): {e}') from e
+        want = jax.tree.map(np.shape, _resume_blob(ts))
+        if jax.tree.map(np.shape, blob) != want:
+            raise ValueError(f'{start} does not fit this run: its networks or observation size differ '
+                             f'(another body, or other --ppo.policy-hidden / --ppo.value-hidden?)')
         ts = ts.replace(**blob)
-        log(f'resumed from {state_path} at iteration {int(ts.iteration)}')
+        log(f'resumed from {start} at iteration {int(ts.iteration)}')
     per_iter = cfg.ppo.num_envs * cfg.ppo.unroll_length
     csv_path = os.path.join(cfg.out, 'progress.csv')
     metrics, last_save, chunk_s, header = {}, time.perf_counter(), 0.0, None
