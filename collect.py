@@ -12,6 +12,7 @@ Examples:
   python collect.py --dataset pointmaze-medium-navigate --num-episodes 1000000 --output shards
   python collect.py --resume datasets/pointmaze-medium-navigate      # continue an interrupted one
   python collect.py --merge datasets/pointmaze-medium-navigate       # shards -> NAME-v0.npz, NAME-v0-val.npz
+  python collect.py --shard datasets/antmaze-large-navigate --shard-episodes 100   # NAME-v0[-val].npz -> shards
 """
 
 import dataclasses
@@ -50,6 +51,12 @@ class CollectConfig:
     """Discard a partial collection of this dataset in --out-dir and start over."""
     merge: Optional[str] = None
     """DIR/NAME of a sharded dataset: write its shards into DIR/NAME-v0.npz and -val.npz, then stop."""
+    shard: Optional[str] = None
+    """DIR/NAME of a dataset in .npz files (ours, or any in OGBench's format): write
+    DIR/NAME-v0.npz and -val.npz (where it exists) as shards of --shard-episodes episodes with
+    their indexes (for train.py --shard-rotation), then stop; the .npz files stay."""
+    shard_episodes: int = 1000
+    """Episodes per shard for --shard."""
     progress: bool = True
     """Show a progress bar (episodes, transitions/s, ETA)."""
 
@@ -60,6 +67,17 @@ def _merge(stem: str):
     for split in ('', '-val'):
         out = datafiles.merge_shards(f'{stem}{split}{datafiles.INDEX_SUFFIX}')
         print(f'wrote {out}')
+
+
+def _shard(stem: str, shard_episodes: int):
+    from mjx_gcrl import collect, datafiles
+    stem = os.path.join(os.path.dirname(stem), collect.file_stem(os.path.basename(stem)))
+    if not os.path.isfile(f'{stem}.npz'):
+        raise ValueError(f'--shard: no {stem}.npz')
+    for split in ('', '-val'):
+        if os.path.isfile(f'{stem}{split}.npz'):
+            index = datafiles.split_npz(f'{stem}{split}.npz', shard_episodes)
+            print(f'wrote {index} and {len(datafiles.read_index(index)["shards"])} shard(s)')
 
 
 def _resumed(cfg: CollectConfig):
@@ -83,6 +101,8 @@ def main(argv=None):
     try:
         if cfg.merge:
             return _merge(cfg.merge)
+        if cfg.shard:
+            return _shard(cfg.shard, cfg.shard_episodes)
         recipe = None
         if cfg.resume:
             cfg, recipe = _resumed(cfg)

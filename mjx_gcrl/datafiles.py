@@ -374,6 +374,37 @@ def merge_shards(index_path: str | os.PathLike, out_path: str | os.PathLike | No
     return out
 
 
+def split_npz(npz_path: str | os.PathLike, shard_episodes: int) -> Path:
+    """An OGBench .npz (ours or any in its format) as shards of `shard_episodes` whole episodes
+    each (the last may hold fewer), the reverse of `merge_shards`: NAME.npz becomes
+    NAME.shards/train-00000.npz, ... and NAME.index.json; NAME-val.npz becomes
+    NAME.shards/val-*.npz and NAME-val.index.json. The file is validated first and read
+    whole (a file larger than host memory is collected as shards instead); the index's
+    checksum is the file's contents'. Returns the index path."""
+    if shard_episodes < 1:
+        raise ValueError(f'shard_episodes must be at least 1, not {shard_episodes}')
+    path = Path(npz_path)
+    arrays = load_npz(path)
+    stem, split = (path.name[:-len('-val.npz')], 'val') if path.name.endswith('-val.npz') else (path.name[:-4], 'train')
+    shard_dir = path.parent / f'{stem}.shards'
+    shard_dir.mkdir(exist_ok=True)
+    for old in shard_dir.glob(f'{split}-*.npz'):
+        old.unlink()
+    ends = np.flatnonzero(arrays['terminals']) + 1
+    cuts = [0] + [int(ends[min(k + shard_episodes, len(ends)) - 1]) for k in range(0, len(ends), shard_episodes)]
+    shards = []
+    for k, (lo, hi) in enumerate(zip(cuts[:-1], cuts[1:])):
+        part = {key: v[lo:hi] for key, v in arrays.items()}
+        dst = shard_dir / f'{split}-{k:05d}.npz'
+        save_npz(dst, part)
+        shards.append(dict(file=os.path.relpath(dst, path.parent), episodes=int(part['terminals'].sum()),
+                           rows=hi - lo, sha256=checksum(part)))
+    index_path = path.parent / f'{path.name[:-4]}{INDEX_SUFFIX}'
+    write_index(index_path, dict(name=stem, split=split, episodes=len(ends), rows=int(ends[-1]), sha256=checksum(arrays),
+                                 shapes={key: list(v.shape) for key, v in arrays.items()}, shards=shards))
+    return index_path
+
+
 def dataset_size(path: str | os.PathLike) -> dict[str, int]:
     """rows, transitions, obs_dim and act_dim of an .npz or an index, without reading the
     observations (an .npz's terminals are read to count its episodes)."""

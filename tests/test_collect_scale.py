@@ -13,6 +13,7 @@ import dataclasses
 import importlib.util
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -234,6 +235,28 @@ def test_shards_load_like_the_merged_file(reference, tmp_path, monkeypatch):
         data.load_dataset(index)
     with pytest.raises(data.DatasetError, match='a shard changed'):
         datafiles.merge_shards(index, tmp_path / 'merged.npz')
+
+
+def test_an_npz_splits_into_shards_that_load_like_it(reference, tmp_path):
+    for split in ('', '-val'):
+        shutil.copy(os.path.join(reference['dir'], f'{STEM}{split}.npz'), tmp_path)
+    _cli().main(['--shard', str(tmp_path / NAME), '--shard-episodes', '3'])
+    index = tmp_path / f'{STEM}{datafiles.INDEX_SUFFIX}'
+    shards = datafiles.read_index(index)['shards']
+    assert [s['episodes'] for s in shards] == [3, 3, 3, 1] and [s['rows'] for s in shards] == [603, 603, 603, 201]
+    assert [s['file'] for s in shards][0] == f'{STEM}.shards/train-00000.npz'
+    assert [s['file'] for s in datafiles.read_index(tmp_path / f'{STEM}-val{datafiles.INDEX_SUFFIX}')['shards']] == [
+        f'{STEM}.shards/val-00000.npz']
+    ref = data.load_dataset(os.path.join(reference['dir'], f'{STEM}.npz'))
+    got = data.load_dataset(index)
+    for k in ('observations', 'next_observations', 'actions', 'terminals', 'traj_end'):
+        np.testing.assert_array_equal(getattr(got, k), getattr(ref, k), err_msg=k)
+    merged = datafiles.merge_shards(index, tmp_path / 'back.npz')  # and back, bit for bit
+    assert datafiles.checksum(datafiles.load_npz(merged)) == _sha(reference['card'])
+    with pytest.raises(ValueError, match='at least 1'):
+        datafiles.split_npz(tmp_path / f'{STEM}.npz', 0)
+    with pytest.raises(SystemExit, match='no .*pointmaze-giant-navigate-v0.npz'):
+        _cli().main(['--shard', str(tmp_path / 'pointmaze-giant-navigate')])
 
 
 @pytest.mark.parametrize('change, pattern', [

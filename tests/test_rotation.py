@@ -28,27 +28,14 @@ CFG = dict(env='pointmaze-tiny-navigate', agent='gcivl', seeds=2, batch_size=64,
            eval_interval=40)
 
 
-def _write_shards(src: str, out_dir: str, episodes) -> list[dict]:
-    """The episodes of the .npz `src` cut into shards of `episodes` episodes each, with their
-    index, in out_dir (as collect.py --output shards writes them). Returns each shard's
-    transitions (data.transitions_from_arrays)."""
-    arrays = datafiles.load_npz(src)
-    ends = np.flatnonzero(arrays['terminals']) + 1
-    os.makedirs(os.path.join(out_dir, f'{STEM}.shards'), exist_ok=True)
-    shards, parts, e = [], [], 0
-    for k, n in enumerate(episodes):
-        lo, hi = (ends[e - 1] if e else 0), ends[e + n - 1]
-        part = {key: v[lo:hi] for key, v in arrays.items()}
-        name = f'{STEM}.shards/train-{k:05d}.npz'
-        datafiles.save_npz(os.path.join(out_dir, name), part)
-        shards.append(dict(file=name, episodes=n, rows=int(hi - lo), sha256=datafiles.checksum(part)))
-        parts.append(data.transitions_from_arrays(part))
-        e += n
-    shapes = {key: [None, *v.shape[1:]] for key, v in arrays.items()}
-    datafiles.write_index(os.path.join(out_dir, STEM + datafiles.INDEX_SUFFIX), dict(
-        name=STEM, split='train', episodes=e, rows=int(ends[e - 1]), sha256=datafiles.checksum(
-            {key: v[:ends[e - 1]] for key, v in arrays.items()}), shapes=shapes, shards=shards))
-    return parts
+def _write_shards(arrays: dict, out_dir: str, shard_episodes: int) -> list:
+    """`arrays` as the shards `datafiles.split_npz` makes (`shard_episodes` episodes each) in
+    out_dir, the .npz itself removed. Returns each shard's transitions (data.transitions_from_arrays)."""
+    npz = os.path.join(out_dir, f'{STEM}.npz')
+    datafiles.save_npz(npz, arrays)
+    index = datafiles.split_npz(npz, shard_episodes)
+    os.remove(npz)
+    return [data.transitions_from_arrays(datafiles.load_shard(s)) for s in datafiles.read_index(index)['shards']]
 
 
 @pytest.fixture(scope='module')
@@ -56,15 +43,16 @@ def sharded(tiny_dataset_dir, tmp_path_factory):
     """'three': the 40 episodes as shards of EPISODES; 'one': the first 15 as one shard, and
     'npz' those 15 as one .npz (every padded group, the one shard and the .npz hold 15 x 200
     transitions, so the training programs are the same shapes and compile once)."""
-    src = os.path.join(tiny_dataset_dir, f'{STEM}.npz')
-    out = {}
-    for name, episodes in (('three', EPISODES), ('one', EPISODES[:1])):
-        d = str(tmp_path_factory.mktemp(name))
-        out[name] = dict(dir=d, parts=_write_shards(src, d, episodes))
-    arrays = datafiles.load_npz(src)
+    arrays = datafiles.load_npz(os.path.join(tiny_dataset_dir, f'{STEM}.npz'))
     rows = np.flatnonzero(arrays['terminals'])[EPISODES[0] - 1] + 1
+    first = {k: v[:rows] for k, v in arrays.items()}
+    out = {}
+    for name, part in (('three', arrays), ('one', first)):
+        d = str(tmp_path_factory.mktemp(name))
+        out[name] = dict(dir=d, parts=_write_shards(part, d, EPISODES[0]))
+    assert [len(p['observations']) for p in out['three']['parts']] == [15 * 200, 15 * 200, 10 * 200]
     out['npz'] = dict(dir=str(tmp_path_factory.mktemp('npz')))
-    datafiles.save_npz(os.path.join(out['npz']['dir'], f'{STEM}.npz'), {k: v[:rows] for k, v in arrays.items()})
+    datafiles.save_npz(os.path.join(out['npz']['dir'], f'{STEM}.npz'), first)
     return out
 
 
