@@ -46,8 +46,11 @@ class DatasetError(ValueError):
 def dataset_name(path: str | os.PathLike) -> str:
     """`.../pointmaze-medium-navigate-v0-val.npz` -> `pointmaze-medium-navigate-v0`.
 
-    Both splits come from one collection run, so the remedy names the dataset, not the split.
+    Both splits come from one collection run, so the remedy names the dataset, not the split;
+    a shard (`NAME.shards/train-00000.npz`) names its dataset too.
     """
+    if Path(path).parent.name.endswith('.shards'):
+        return Path(path).parent.name[:-len('.shards')]
     name = Path(path).name
     if name.endswith('.npz'):
         name = name[:-len('.npz')]
@@ -342,6 +345,26 @@ def read_index(path: str | os.PathLike) -> dict:
             raise DatasetError(f'{str(path)!r} lists the shard {shard["file"]!r}, which does not exist. '
                                f'{_collect_hint(path)}')
     return index
+
+
+def check_shard_headers(index: dict) -> None:
+    """Every shard of a `read_index` index readable, with the rows and the row shapes its
+    index says, from the members' headers alone (no array data): a truncated or replaced
+    shard is refused before training starts, not when its turn comes. Its contents are
+    checked against its checksum when it loads (`load_shard`)."""
+    want = {k: tuple(v[1:]) for k, v in index['shapes'].items()}
+    for shard in index['shards']:
+        try:
+            members = npz_members(shard['path'])
+        except _READ_ERRORS as e:
+            raise DatasetError(f'{str(shard["path"])!r} cannot be read ({type(e).__name__}: {e}): truncated or '
+                               f'not an .npz. {_collect_hint(shard["path"])}') from e
+        for key, row_shape in want.items():
+            got = members.get(key)
+            if got is None or got[0][:1] != (shard['rows'],) or tuple(got[0][1:]) != row_shape:
+                raise DatasetError(f'{str(shard["path"])!r}: {key!r} is {got[0] if got else "missing"}, its index says '
+                                   f'({shard["rows"]}, {", ".join(map(str, row_shape))}). '
+                                   f'{_collect_hint(shard["path"])}')
 
 
 def _index_name(path) -> str:

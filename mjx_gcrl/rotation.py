@@ -116,9 +116,10 @@ def make_plan(path, cfg: config.TrainConfig) -> Plan:
     not a shard index, before anything is loaded."""
     if not datafiles.is_index(path):
         raise DatasetError(f'--shard-rotation trains on the shards of a sharded dataset, and {path} is a single '
-                           f'.npz. Write it as shards (python collect.py --dataset {cfg.env} --output shards; '
-                           f'collect.py --merge makes the .npz again), or train without --shard-rotation.')
+                           f'.npz. Write it as shards (python collect.py --shard DIR/{cfg.env}, or collect it with '
+                           f'--output shards; collect.py --merge makes the .npz again), or train without --shard-rotation.')
     index = datafiles.read_index(path)
+    datafiles.check_shard_headers(index)
     shards, g = index['shards'], cfg.shard_group
     groups = tuple(tuple(shards[i:i + g]) for i in range(0, len(shards), g))
     shapes = index['shapes']

@@ -8,6 +8,7 @@ format), 15 + 15 + 10 episodes: the last group is padded to the others' size."""
 
 import dataclasses
 import os
+import shutil
 import signal
 
 import jax
@@ -251,6 +252,21 @@ def test_rotation_is_refused_before_anything_is_loaded_or_compiled(sharded, tiny
         plan.resume(other, 50)
     with pytest.raises(ValueError, match='no shard rotation position'):
         plan.resume({}, 50)
+    # a truncated last shard, or one whose rows differ from its index, is found at the start
+    bad = tmp_path / 'bad'
+    shutil.copytree(sharded['three']['dir'], bad)
+    last = bad / f'{STEM}.shards' / 'train-00002.npz'
+    last.write_bytes(last.read_bytes()[:1000])
+    with pytest.raises(data.DatasetError, match=r'train-00002\.npz.* cannot be read .*truncated'):
+        run(str(bad), shard_rotation=20)
+    first = bad / f'{STEM}.shards' / 'train-00000.npz'
+    shutil.copy(bad / f'{STEM}.shards' / 'train-00001.npz', last)
+    arrays = datafiles.load_npz(first)
+    datafiles.save_npz(first, {k: v[:201] for k, v in arrays.items()})
+    with pytest.raises(data.DatasetError, match=r"train-00000\.npz.*'actions' is \(201, 2\), its index says "
+                                                r"\(3015, 2\)\. Regenerate it with `python collect.py --dataset "
+                                                r"pointmaze-tiny-navigate-v0`"):
+        run(str(bad), shard_rotation=20)
 
 
 def test_geometry_spans_every_group(sharded, monkeypatch):
