@@ -25,8 +25,9 @@ Conventions:
   Gaussian's alone the std grows without bound where tanh saturates, as a CPU run showed).
   The deterministic action is tanh(mean).
 - Truncated episodes bootstrap with V(final_obs); terminated ones do not.
-- Observations are normalised by running statistics updated after each iteration's
-  update (the rollout and its update see the same statistics, so the ratio starts at 1).
+- Observations are normalised by running statistics, started from the first reset's
+  observations and updated after each iteration's update (the rollout and its update see
+  the same statistics, so the ratio starts at 1).
 - Policy and value have separate Adam states and gradient clips: early value gradients
   are ~10x the policy's, and a shared global-norm clip would shrink the policy's steps.
 """
@@ -247,7 +248,11 @@ class PPO:
         x = jnp.zeros((1, self.env.obs_dim))
         params = dict(policy=self.policy.init(k_pi, x)['params'], value=self.value.init(k_v, x)['params'])
         env_state = jax.vmap(self.env.reset)(jax.random.split(k_env, self.cfg.num_envs))
-        return TrainState(params=params, opt_state={k: self.tx.init(v) for k, v in params.items()}, norm=Normalizer.create(self.env.obs_dim),
+        # Statistics of the first observations, so that the first rollout does not see every
+        # feature divided by the empty statistics' 1e-3 (and clipped to +-10).
+        norm = Normalizer.create(self.env.obs_dim)
+        norm = norm.update(env_state.obs) if self.cfg.normalize_obs else norm
+        return TrainState(params=params, opt_state={k: self.tx.init(v) for k, v in params.items()}, norm=norm,
                           env_state=env_state, key=key, iteration=jnp.zeros((), jnp.int32))
 
     def _norm(self, norm, obs):
