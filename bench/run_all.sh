@@ -16,6 +16,8 @@
 #                                    # one core, then MJX parity with the C engine (default and 100/50 solvers) (~8 min)
 #   bash bench/run_all.sh humanoid-expert  # the humanoid expert's PPO for HX_BUDGET s (540), resumed from runs/humanoid_expert
 #                                    # (HX_INIT; carry it), into $OUT/humanoid_expert/; HX_ARGS: more flags
+#   bash bench/run_all.sh humanoid-check   # that expert: speed and falls, oracle-steered success (medium, large,
+#                                    # giant), the 1M humanoidmaze-medium-navigate collection beside ogbench's loop (~9 min)
 #   bash bench/run_all.sh fused      # bar 2: the frozen passes as fused kernels, alone and in the update, then a profile (~8 min)
 #   bash bench/run_all.sh train      # bar 2: TRAIN_CONFIGS beside the host loop, then a kernel profile (PROFILE_OPTIONS, e.g. foldout; default: the default program) (~4 min)
 #   bash bench/run_all.sh precision  # bfloat16's float32 ends: error at trained scale and updates/s, beside OLD's program (~7 min)
@@ -123,6 +125,17 @@ if [ "${1:-}" = humanoid-expert ]; then
   mkdir -p "$OUT/humanoid_expert"
   [ -f "$src/ppo_state.msgpack" ] && cp "$src"/ppo_state.msgpack "$src"/humanoid_expert.npz "$src"/progress.csv "$OUT/humanoid_expert/"
   run 590 -m mjx_gcrl.expert.humanoid --out "$OUT/humanoid_expert" --time-budget-s "${HX_BUDGET:-540}" ${HX_ARGS:-}
+  exit
+fi
+if [ "${1:-}" = humanoid-check ]; then
+  # the humanoid expert of MJX_GCRL_HUMANOID_EXPERT (default runs/humanoid_expert/humanoid_expert.npz: carry it):
+  # its speed and falls, its oracle-steered success on the 5 tasks of medium, large and giant (HX_EPISODES
+  # per task), then the 1M-transition humanoidmaze-medium-navigate collection beside the ogbench loop
+  export MJX_GCRL_HUMANOID_EXPERT=${MJX_GCRL_HUMANOID_EXPERT:-runs/humanoid_expert/humanoid_expert.npz}
+  run 120 bench/bench_expert.py --body humanoid --envs 1024 --steps 1000 --physics train
+  run 200 bench/bench_oracle.py --body humanoid --layouts medium large giant --episodes "${HX_EPISODES:-20}"
+  run 250 bench/bench_collect.py --dataset humanoidmaze-medium-navigate --walls local --ogbench-steps 2000 --repeats 1
+  fold
   exit
 fi
 if [ "${1:-}" = scale ]; then
