@@ -23,10 +23,12 @@ TINY = dict(env='pointmaze-tiny-navigate', batch_size=256, hidden_dims=(64, 64),
 
 
 ZOO = {'gciql': (3000, 0.2)}
-"""The other agents of the tiny maze's learning test: (updates, least success of seed 0).
-GCIQL measured 74% at 3000 updates, untrained 0%. GCBC (16% at 4000), Pi-GCIQL (22%) and
-CRL (16% at 1000) are not in it: on another draw of the tiny dataset GCBC fell to 4%, too
-close to its untrained 0% for a CI bar; they train and evaluate through train.py's tests."""
+"""The other agents of the tiny maze's learning test (its slow variant): (updates, least
+success of seed 0). GCIQL measured 74% at 3000 updates, untrained 0%; in CI it is left to its
+loss tests, for its 3000 CPU updates' time (the other agents learn the BFS oracle's direction
+in tests/test_zoo.py). GCBC (16% at 4000), Pi-GCIQL (22%) and CRL (16% at 1000) are not in
+it: on another draw of the tiny dataset GCBC fell to 4%, too close to its untrained 0% for a
+bar."""
 ZOO_NETS = dict(hidden_dims=(64, 64), batch_size=256)
 
 
@@ -49,7 +51,9 @@ def joint_evaluate(env, num_episodes, length):
     return joint
 
 
-def test_tiny_maze_learns_in_one_program(tiny_dataset_dir):
+@pytest.mark.parametrize('zoo', [pytest.param({}, id='pi-hiql'),
+                                 pytest.param(ZOO, id='pi-hiql+gciql', marks=pytest.mark.slow)])
+def test_tiny_maze_learns_in_one_program(tiny_dataset_dir, zoo):
     """Pi-HIQL: collection + 3000 updates + evaluation compiled as one program, 2 seeds; and
     GCBC, GCIQL, Pi-GCIQL and CRL (seed 0) trained by the Trainer's chunks on the session's
     tiny dataset. Every agent, untrained and trained, is then evaluated on the same tasks (the
@@ -72,7 +76,7 @@ def test_tiny_maze_learns_in_one_program(tiny_dataset_dir):
     seed = lambda tree, i: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
     start = tr.init(keys, None).agent
     untrained, trained = [seed(start, 0), seed(start, 1)], [seed(states.agent, 0), seed(states.agent, 1)]
-    for name, (updates, _) in ZOO.items():
+    for name, (updates, _) in zoo.items():
         zcfg = dataclasses.replace(cfg, agent=name, seeds=1, train_steps=updates, eval_interval=updates,
                                    log_interval=updates, dataset_dir=tiny_dataset_dir, **ZOO_NETS)
         ztr = Trainer(zcfg)
@@ -83,7 +87,7 @@ def test_tiny_maze_learns_in_one_program(tiny_dataset_dir):
         trained.append(seed(zend.agent, 0))
     joint = joint_evaluate(tr.env, cfg.eval_episodes, cfg.eval_episode_length)
     ev_keys = eval_keys(keys, 3000)
-    ev_keys = jnp.concatenate([ev_keys, jnp.repeat(ev_keys[:1], len(ZOO), 0)])  # every seed 0 alike
+    ev_keys = jnp.concatenate([ev_keys, jnp.repeat(ev_keys[:1], len(zoo), 0)])  # every seed 0 alike
     before = np.asarray(joint(tuple(untrained), ev_keys)).mean(-1)  # [agents]
     after_tasks = np.asarray(joint(tuple(trained), ev_keys))
     after = after_tasks.mean(-1)
@@ -95,7 +99,7 @@ def test_tiny_maze_learns_in_one_program(tiny_dataset_dir):
     # moves by +-0.15 with the dataset's draw)
     per_task = np.asarray(evals['per_task'])[-1]  # [seeds, tasks]
     assert (per_task.mean(0) >= 0.5).all(), per_task
-    for i, (name, (_, least)) in enumerate(ZOO.items(), 2):
+    for i, (name, (_, least)) in enumerate(zoo.items(), 2):
         assert before[i] == 0 and after[i] >= least, (name, before[i], after[i])
     assert np.isfinite(np.asarray(metrics['value/loss'])).all()
     assert int(states.step[0]) == 3000
