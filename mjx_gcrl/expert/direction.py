@@ -35,13 +35,24 @@ OBS_DIM, ACT_DIM = 29, 8
 
 
 @dataclasses.dataclass(frozen=True)
-class DirectionEnvConfig:
-    """The open-floor direction-following task."""
+class DirectionConfig:
+    """What every body's open-floor direction task is configured by."""
 
     episode_length: int = 1000
-    """Env steps before an episode is truncated (and the ant reset)."""
+    """Env steps before an episode is truncated (and the body reset)."""
     direction_every: int = 100
     """Env steps between new commanded directions (OGBench: 100)."""
+    solver_iterations: Optional[int] = None
+    """Newton iterations of the constraint solver (None: the maze body's budget, e.g.
+    `AntMazeEnv.mjx_solver_iterations`, so the expert learns the physics it collects data in)."""
+    ls_iterations: Optional[int] = None
+    """Line-search iterations per Newton iteration (None: the maze body's, e.g. `AntMazeEnv.mjx_ls_iterations`)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DirectionEnvConfig(DirectionConfig):
+    """The ant's open-floor direction-following task."""
+
     healthy_reward: float = 1.0
     """Reward per step for ending the step healthy."""
     ctrl_cost: float = 0.05
@@ -55,11 +66,15 @@ class DirectionEnvConfig:
     """Also terminate when the torso is upside down (its z axis points down)."""
     random_heading: bool = True
     """Start each episode with a uniformly random yaw (else OGBench's fixed heading)."""
-    solver_iterations: Optional[int] = None
-    """Newton iterations of the constraint solver (None: the maze ant's budget,
-    `AntMazeEnv.mjx_solver_iterations`, so the expert learns the physics it collects data in)."""
-    ls_iterations: Optional[int] = None
-    """Line-search iterations per Newton iteration (None: `AntMazeEnv.mjx_ls_iterations`)."""
+
+
+def put_task_model(mj_model, cfg: DirectionConfig, maze_env_cls):
+    """The MJX model of a direction task: cfg's solver budget, else the maze body's
+    (`maze_env_cls.mjx_solver_iterations` / `mjx_ls_iterations`; None there: the model's own)."""
+    return put_mjx_model(
+        mj_model,
+        cfg.solver_iterations if cfg.solver_iterations is not None else maze_env_cls.mjx_solver_iterations,
+        cfg.ls_iterations if cfg.ls_iterations is not None else maze_env_cls.mjx_ls_iterations)
 
 
 @struct.dataclass
@@ -171,12 +186,7 @@ class DirectionEnv(DirectionTask):
 
     def __init__(self, cfg: DirectionEnvConfig = DirectionEnvConfig()):
         mj_model = build_ant_spec(maze=None, max_contacts=AntMazeEnv.mjx_max_contacts).compile()
-        # The maze ant's MJX budget unless told otherwise (None there: the model's 100 / 50).
-        model = put_mjx_model(
-            mj_model,
-            cfg.solver_iterations if cfg.solver_iterations is not None else AntMazeEnv.mjx_solver_iterations,
-            cfg.ls_iterations if cfg.ls_iterations is not None else AntMazeEnv.mjx_ls_iterations)
-        super().__init__(cfg, mj_model, model)
+        super().__init__(cfg, mj_model, put_task_model(mj_model, cfg, AntMazeEnv))
         self._qpos0 = jnp.asarray(self.mj_model.qpos0, jnp.float32)
 
     def body_obs(self, data):

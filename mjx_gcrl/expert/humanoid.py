@@ -43,8 +43,8 @@ import jax.numpy as jnp
 from mjx_gcrl.env import humanoid as body
 from mjx_gcrl.env import mazes
 from mjx_gcrl.env.humanoid import HumanoidMazeEnv, build_humanoid_spec
-from mjx_gcrl.env.maze import EnvConfig, put_mjx_model
-from mjx_gcrl.expert.direction import DirectionTask, DirState, with_yaw
+from mjx_gcrl.env.maze import EnvConfig
+from mjx_gcrl.expert.direction import DirectionConfig, DirectionTask, DirState, put_task_model, with_yaw
 from mjx_gcrl.expert.ppo import PPOConfig
 from mjx_gcrl.expert.train import ExpertTrainConfig, train
 
@@ -54,13 +54,9 @@ HEAD_Z, UP_Z = 21, 36
 
 
 @dataclasses.dataclass(frozen=True)
-class HumanoidDirectionConfig:
+class HumanoidDirectionConfig(DirectionConfig):
     """The humanoid's open-floor direction-following task (module docstring)."""
 
-    episode_length: int = 1000
-    """Env steps before an episode is truncated (and the humanoid reset)."""
-    direction_every: int = 100
-    """Env steps between new commanded directions (OGBench: 100)."""
     target_speed: float = 1.5
     """Speed along the command (m/s) from which the move term is full. A humanoidmaze episode
     (2,000 steps of 0.025 s) crosses the medium maze's longest task at ~1 m/s."""
@@ -72,10 +68,6 @@ class HumanoidDirectionConfig:
     """Share of episodes that start upright (the rest start lying, as in the maze)."""
     reset_pool: int = 4096
     """Lying start states made once when the env is built (the maze reset, 40 random actions)."""
-    solver_iterations: int | None = None
-    """Newton iterations (None: the maze humanoid's `HumanoidMazeEnv.mjx_solver_iterations`)."""
-    ls_iterations: int | None = None
-    """Line-search iterations (None: `HumanoidMazeEnv.mjx_ls_iterations`)."""
 
 
 def tolerance(x, lower, upper, margin, sigmoid='gaussian', value_at_margin=0.1):
@@ -117,11 +109,7 @@ class HumanoidDirectionEnv(DirectionTask):
 
     def __init__(self, cfg: HumanoidDirectionConfig = HumanoidDirectionConfig(), pool_batch: int | None = None):
         mj_model = build_humanoid_spec(None, max_contacts=HumanoidMazeEnv.mjx_max_contacts).compile()
-        model = put_mjx_model(
-            mj_model,
-            cfg.solver_iterations if cfg.solver_iterations is not None else HumanoidMazeEnv.mjx_solver_iterations,
-            cfg.ls_iterations if cfg.ls_iterations is not None else HumanoidMazeEnv.mjx_ls_iterations)
-        super().__init__(cfg, mj_model, model)
+        super().__init__(cfg, mj_model, put_task_model(mj_model, cfg, HumanoidMazeEnv))
         self._qpos0 = jnp.asarray(mj_model.qpos0, jnp.float32)
         self.pool_qpos, self.pool_qvel = self._lying_pool(cfg.reset_pool, pool_batch)
 
