@@ -54,6 +54,7 @@ def env():
     return hx.HumanoidDirectionEnv(TINY, pool_batch=4)
 
 
+@pytest.mark.slow  # its reset and step programs compile for about 2 minutes on a CPU (CI's time limit)
 def test_starts_lying_or_upright_and_steps(env):
     # the lying pool is the maze reset: after 40 random actions every humanoid is on the floor
     heads = jax.vmap(lambda q, v: env.get_obs(env._data0.replace(qpos=q, qvel=v), jnp.zeros(2)))(
