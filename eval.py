@@ -26,7 +26,8 @@ class EvalConfig:
     """Evaluate every seed's policy in the `ogbench` package's own CPU env instead of MJX."""
     value_maps: bool = False
     """Also draw seed 0's value function V(s, g) over the maze for each task's goal (point mazes;
-    needs matplotlib: pip install -e ".[plots]") into the run directory."""
+    needs matplotlib: pip install -e ".[plots]") into the run directory: value-taskT-STEP.png, and
+    value-maps-STEP.npz, the grids, which `python -m mjx_gcrl.plots` draws beside other runs'."""
 
 
 def main(argv=None):

@@ -19,6 +19,11 @@ is left; the jobs that do not fit are listed in the table as left for a later ca
 has finished, later estimates are scaled by the largest ratio of measured to estimated time of
 this call's jobs, so a faster device (an H200) fits more jobs and a slower one fewer. A job's
 seeds split over the visible GPUs (TrainConfig.devices 0), and the estimate divides them likewise.
+
+--value-maps: on a point maze, each job holding seed 0 of an agent with a state-value net
+also writes that seed's value maps (every task's goal) to $OUT/value_maps/ once it ends, and
+once every agent of the comparison has them, draws them side by side, task 1, into
+$OUT/value_maps_DATASET.png (`python -m mjx_gcrl.plots` draws them again from the files).
 """
 
 from __future__ import annotations
@@ -122,6 +127,31 @@ def is_done(job: Job, done: list[dict]) -> bool:
     return any(s['dataset'] == job.dataset and s['agent'] == job.agent and want <= set(s['seeds']) for s in done)
 
 
+def value_maps(job: Job, run_dir: str, out: str, pairs, protocol_name: str, log) -> None:
+    """Seed 0's value maps of a finished job into out/value_maps/; the pair's figure once
+    every agent of job's comparison has its file. Skipped, with a line, where there is no
+    map to draw (not a point maze, no value net) or no matplotlib."""
+    from mjx_gcrl import plots
+    from mjx_gcrl.evaluate_run import value_grids_of_run
+
+    folder = os.path.join(out, 'value_maps')
+    os.makedirs(folder, exist_ok=True)
+    name = lambda agent: os.path.join(folder, f'{protocol_name}_{job.dataset}_{agent}.npz')  # noqa: E731
+    try:
+        value_grids_of_run(run_dir, name(job.agent))
+    except ValueError as e:
+        log(f'{job.name}: no value maps ({e})')
+        return
+    for dataset, agents in pairs:
+        files = [name(agent) for agent in agents]
+        if dataset == job.dataset and job.agent in agents and all(os.path.isfile(f) for f in files):
+            try:
+                path = plots.draw_value_maps(files, os.path.join(out, f'value_maps_{dataset}.png'))
+                log(f'{job.name}: value maps of {", ".join(agents)} drawn in {path}')
+            except ImportError:
+                log(f'{job.name}: no matplotlib here: draw the maps with python -m mjx_gcrl.plots {" ".join(files)}')
+
+
 def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('--env', default='pointmaze-medium-navigate', help='dataset of the comparison (without --rows)')
@@ -139,6 +169,8 @@ def parse(argv=None):
     p.add_argument('--dtype', default='float32', choices=['float32', 'bfloat16'])
     p.add_argument('--time-budget-s', type=float, default=None, help='start a job only if its estimate fits')
     p.add_argument('--done', default=None, help='skip jobs whose summaries are under this directory (results/)')
+    p.add_argument('--value-maps', action='store_true',
+                   help="write seed 0's value maps of each point-maze job to $OUT/value_maps/, and draw each pair's")
     p.add_argument('--dataset-dir', default='datasets')
     p.add_argument('--work-dir', default='/tmp/protocol_runs', help='run directories (with their checkpoints)')
     # sizes for a CPU test (a protocol other than custom refuses them)
@@ -209,6 +241,8 @@ def main(argv=None, log=print):
             os.makedirs(os.path.join(out, 'ledger'), exist_ok=True)
             path = os.path.join(out, 'ledger', f'{a.protocol}_{job.name}.json')
             atomic_write(path, ledger.dumps(summary, path))
+        if out and a.value_maps and job.seed == 0:
+            value_maps(job, cfg.run_dir, out, pairs, a.protocol, log)
         updates, success = ledger.success_table(summary)
         final = success[-1].mean(-1)
         wall = summary['wall_clock_s']

@@ -82,13 +82,13 @@ fi
 if [ "${1:-}" = ledger ]; then
   # estimates (bench/protocol.py ESTIMATE) gate each job, so none is cut off at the call's limit
   run 590 bench/protocol.py --rows ${LEDGER_ROWS:-1 2 3} --seeds-per-job "${LEDGER_SEEDS_PER_JOB:-auto}" \
-      --time-budget-s "${LEDGER_BUDGET:-540}" --done results --dataset-dir /tmp/ds
+      --time-budget-s "${LEDGER_BUDGET:-540}" --done results --dataset-dir /tmp/ds --value-maps
   exit
 fi
 if [ "${1:-}" = protocol ]; then
   run 590 bench/protocol.py --env "${PROTOCOL_ENV:-pointmaze-medium-navigate}" --agents ${PROTOCOL_AGENTS:-hiql pi-hiql} \
       --seeds "${PROTOCOL_SEEDS:-8}" --seeds-per-job "${PROTOCOL_SEEDS_PER_JOB:-auto}" --dtype "${PROTOCOL_DTYPE:-float32}" \
-      --time-budget-s "${LEDGER_BUDGET:-540}" --done results --dataset-dir /tmp/ds
+      --time-budget-s "${LEDGER_BUDGET:-540}" --done results --dataset-dir /tmp/ds --value-maps
   exit
 fi
 nvidia-smi --query-gpu=name --format=csv,noheader

@@ -44,11 +44,8 @@ def evaluate_run(run_dir: str, eval_episodes: int | None = None, step: int | Non
                  ogbench: bool = False, value_maps: bool = False) -> dict:
     cfg, tr, states, step, keys = restore_run(run_dir, eval_episodes, step)
     if value_maps:
-        if tr.obs_dim != 2:
-            raise ValueError('--value-maps draws V over xy, so it needs a point maze (2-d observations)')
-        agent = jax.tree.map(lambda x: x[0], states.agent)
-        if 'value' not in agent.params:
-            raise ValueError(f'--value-maps draws V(s, g), and agent {cfg.agent!r} has no state-value net')
+        agent = _value_map_agent(cfg, tr, states)
+        save_value_grids(cfg, tr, agent, step, os.path.join(run_dir, f'value-maps-{step}.npz'))
         for t, goal in enumerate(np.asarray(tr.env.task_goal), 1):
             plots.save_value_map(os.path.join(run_dir, f'value-task{t}-{step}.png'), agent, tr.env.maze, goal,
                                  title=f'{cfg.env} {cfg.agent} task{t}, step {step}')
@@ -60,6 +57,29 @@ def evaluate_run(run_dir: str, eval_episodes: int | None = None, step: int | Non
     res['backend'] = 'ogbench' if ogbench else 'mjx'
     atomic_write(os.path.join(run_dir, f'eval-{res["backend"]}-{step}.json'), json.dumps(res, indent=1))
     return res
+
+
+def _value_map_agent(cfg, tr, states):
+    """Seed 0's agent of a run whose value can be drawn over xy; ValueError otherwise."""
+    if tr.obs_dim != 2:
+        raise ValueError('--value-maps draws V over xy, so it needs a point maze (2-d observations)')
+    agent = jax.tree.map(lambda x: x[0], states.agent)
+    if 'value' not in agent.params:
+        raise ValueError(f'--value-maps draws V(s, g), and agent {cfg.agent!r} has no state-value net')
+    return agent
+
+
+def save_value_grids(cfg, tr, agent, step: int, path: str) -> str:
+    """One agent's value maps for each of its env's task goals, as `plots.save_value_grids`."""
+    return plots.save_value_grids(path, agent, tr.env.maze, np.asarray(tr.env.task_goal),
+                                  label=f'{cfg.agent} (seed {cfg.seed}, {step:,} updates)')
+
+
+def value_grids_of_run(run_dir: str, path: str) -> str:
+    """The value maps of a run's latest checkpoint (its first seed) for each task's goal,
+    written to path (`plots.draw_value_maps` draws such files side by side)."""
+    cfg, tr, states, step, _ = restore_run(run_dir)
+    return save_value_grids(cfg, tr, _value_map_agent(cfg, tr, states), step, path)
 
 
 def ogbench_env(env: str, episode_length: int):

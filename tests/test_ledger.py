@@ -36,7 +36,7 @@ def runs(tiny_dataset_dir, tmp_path_factory):
             '--work-dir', work] + SMALL
     with cheap_evaluation(), pytest.MonkeyPatch.context() as mp:
         mp.setenv('OUT', out)
-        rows = protocol.main(args + ['--agents', 'gcivl', 'pi-gcivl'], log=lambda *_: None)
+        rows = protocol.main(args + ['--agents', 'gcivl', 'pi-gcivl', '--value-maps'], log=lambda *_: None)
         spec = importlib.util.spec_from_file_location('_train_cli', os.path.join(ROOT, 'train.py'))
         train_cli = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(train_cli)
@@ -112,6 +112,47 @@ def test_protocol_runner_pairs_the_agents_and_goes_on_where_it_ended(runs, tiny_
     later = protocol.main(runs['args'] + ['--agents', 'pi-gcivl', '--seeds-per-job', '1', '--time-budget-s', '1'],
                           log=lambda *_: None)
     assert [r[2] for r in later] == ['0-0', '1-1'] and all(r[-1].startswith('left for a later call') for r in later)
+
+
+def test_protocol_value_maps_are_the_runs_and_drawn_side_by_side(runs, tmp_path):
+    """--value-maps: seed 0's maps of each job, every task's goal, equal to V of the run's
+    restored checkpoint, and the pair drawn into one figure; the plots CLI refuses bad files."""
+    from mjx_gcrl import plots
+    from mjx_gcrl.evaluate_run import restore_run
+
+    folder = os.path.join(runs['out'], 'value_maps')
+    files = [os.path.join(folder, f'custom_pointmaze-tiny-navigate_{a}.npz') for a in ('gcivl', 'pi-gcivl')]
+    grids = [plots.load_value_grids(f) for f in files]
+    for agent, g in zip(('gcivl', 'pi-gcivl'), grids):
+        cfg, tr, states, step, _ = restore_run(os.path.join(runs['work'], f'custom_pointmaze-tiny-navigate_{agent}_seeds0-1'))
+        assert step == 40 and g['label'] == f'{agent} (seed 0, 40 updates)' and g['maze'] == tr.env.maze.name
+        goals = np.asarray(tr.env.task_goal)
+        np.testing.assert_allclose(g['goals'], goals, atol=1e-6)
+        seed0 = jax.tree.map(lambda x: x[0], states.agent)
+        assert g['values'].shape[0] == 5
+        for t in (0, 4):  # each task's own goal, seed 0's net (not seed 1's)
+            want = plots.value_map(seed0, tr.env.maze, goals[t])
+            np.testing.assert_allclose(g['values'][t], want, rtol=1e-5, atol=1e-5)
+        seed1 = plots.value_map(jax.tree.map(lambda x: x[1], states.agent), tr.env.maze, goals[0])
+        assert not np.allclose(np.nan_to_num(g['values'][0]), np.nan_to_num(seed1), atol=1e-4)
+        assert not np.allclose(np.nan_to_num(g['values'][0]), np.nan_to_num(g['values'][4]), atol=1e-4)
+        assert np.isnan(g['values'][0][0]).all()  # the outer wall
+    png = os.path.join(runs['out'], 'value_maps_pointmaze-tiny-navigate.png')
+    from PIL import Image
+    with Image.open(png) as im:
+        w1, h1 = im.size
+    out = str(tmp_path / 'two_rows.png')
+    plots.main(files + ['--out', out, '--tasks', '1', '5'])
+    with Image.open(out) as im:  # two rows of two panels against the pair's one row
+        assert abs(im.size[0] - w1) < 20 and im.size[1] > 1.7 * h1, (im.size, (w1, h1))
+    bad = tmp_path / 'bad.npz'
+    np.savez(bad, values=np.zeros((5, 3, 3)))
+    with pytest.raises(SystemExit, match='not a value-maps file'):
+        plots.main([str(bad), '--out', out])
+    with pytest.raises(SystemExit, match='tasks 1-5, not'):
+        plots.main(files + ['--out', out, '--tasks', '6'])
+    with pytest.raises(SystemExit, match='no such file'):
+        plots.main([str(tmp_path / 'none.npz'), '--out', out])
 
 
 def test_jobs_order_and_estimates():
