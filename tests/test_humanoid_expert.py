@@ -7,7 +7,6 @@ One small env (a 4-state lying pool) serves the env checks; the PPO run is 4 env
 
 import dataclasses
 import json
-import math
 import os
 
 import jax
@@ -39,11 +38,17 @@ def test_walk_reward_by_hand():
     control = (4 + 20.75 / 21) / 5
     np.testing.assert_allclose(terms['move'], (5 * 0.5 + 1) / 6, rtol=1e-6)
     np.testing.assert_allclose(r, control * (5 * 0.5 + 1) / 6, rtol=1e-6)
-    # lying (head at 0.3, 3.14 margins below 1.4; torso on its side, up_z 0): ~0 whatever the speed
-    r_lying, t = hx.walk_reward(jnp.float32(0.3), jnp.float32(0.0), jnp.zeros(21), jnp.float32(3.0), cfg)
-    np.testing.assert_allclose(t['standing'], math.exp(-0.5 * (1.1 / 0.35) ** 2 * -2 * math.log(0.1)), rtol=1e-4)
+    # lying (head at 0.3, 1.1 below 1.4 of a linear margin of 1.4; torso on its side, up_z 0):
+    # small but not 0, and rising with the head, so getting up pays from the floor on
+    r_lying, t = hx.walk_reward(jnp.float32(0.3), jnp.float32(0.0), jnp.zeros(21), jnp.float32(0.0), cfg)
+    np.testing.assert_allclose(t['standing'], 1 - 1.1 / 1.4, rtol=1e-5)
     np.testing.assert_allclose(t['upright'], 1 - 0.9 / 1.9, rtol=1e-6)
-    assert float(r_lying) < 1e-4
+    np.testing.assert_allclose(r_lying, (1 - 1.1 / 1.4) * (1 - 0.9 / 1.9) / 6, rtol=1e-5)
+    r_kneel, _ = hx.walk_reward(jnp.float32(0.9), jnp.float32(0.0), jnp.zeros(21), jnp.float32(0.0), cfg)
+    assert 0 < float(r_lying) < float(r_kneel) < 1 / 6
+    # on the floor at any speed: less than standing still
+    r_slide, _ = hx.walk_reward(jnp.float32(0.3), jnp.float32(0.0), jnp.zeros(21), jnp.float32(3.0), cfg)
+    assert float(r_slide) < 1 / 6
     # walking backwards at full speed earns the standing still reward, no more
     r_back, _ = hx.walk_reward(jnp.float32(1.5), jnp.float32(1.0), jnp.zeros(21), jnp.float32(-1.5), cfg)
     np.testing.assert_allclose(r_back, 1 / 6, rtol=1e-6)

@@ -19,9 +19,10 @@ solver iterations, the 32 deepest contacts):
   states made as the maze env makes them (OGBench's random orientation and joint angles,
   then 40 random actions: the humanoid lies on the floor), so the policy learns to get up,
   which every humanoidmaze episode starts with;
-- reward (dm_control's humanoid walk, with the velocity taken along the command; each term
-  a `tolerance` in [0, 1]): standing(head height >= 1.4, margin 0.35) * upright(torso z axis
-  >= 0.9, linear margin 1.9) * (4 + mean control tolerance) / 5 * (5 * move + 1) / 6, where
+- reward (dm_control's humanoid walk, with the velocity taken along the command and a wider
+  standing term; each term a `tolerance` in [0, 1]): standing(head height >= 1.4, linear
+  margin 1.4: from 0 on the floor) * upright(torso z axis >= 0.9, linear margin 1.9) *
+  (4 + mean control tolerance) / 5 * (5 * move + 1) / 6, where
   move = tolerance(speed along the direction >= `target_speed`, linear margin
   `target_speed`) and speed is the torso's xy displacement along the direction over the env
   step (0.025 s) divided by its duration;
@@ -62,6 +63,11 @@ class HumanoidDirectionConfig(DirectionConfig):
     (2,000 steps of 0.025 s) crosses the medium maze's longest task at ~1 m/s."""
     stand_height: float = 1.4
     """Head height from which the standing term is full (dm_control's)."""
+    stand_margin: float = 1.4
+    """Linear margin of the standing term below stand_height: it rises from 0 with the head
+    from the floor. dm_control's walk has a gaussian margin of 0.35, which gives a lying
+    humanoid (head at ~0.15) a reward of ~1e-12, no signal to get up, and every
+    humanoidmaze episode starts lying."""
     fall_height: float = 1.0
     """A fall is counted when the head drops below this."""
     standing_frac: float = 0.5
@@ -91,7 +97,7 @@ def tolerance(x, lower, upper, margin, sigmoid='gaussian', value_at_margin=0.1):
 def walk_reward(head_z, up_z, action, speed, cfg: HumanoidDirectionConfig):
     """The task's reward and its terms (module docstring), from the state's head height, the
     torso's z axis z component, the action and the speed along the command."""
-    standing = tolerance(head_z, cfg.stand_height, jnp.inf, 0.35)
+    standing = tolerance(head_z, cfg.stand_height, jnp.inf, cfg.stand_margin, 'linear', 0.0)
     upright = tolerance(up_z, 0.9, jnp.inf, 1.9, 'linear', 0.0)
     control = (4.0 + tolerance(action, 0.0, 0.0, 1.0, 'quadratic', 0.0).mean()) / 5.0
     move = (5.0 * tolerance(speed, cfg.target_speed, jnp.inf, cfg.target_speed, 'linear', 0.0) + 1.0) / 6.0
