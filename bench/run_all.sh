@@ -17,7 +17,8 @@
 #   bash bench/run_all.sh humanoid-expert  # the humanoid expert's PPO for HX_BUDGET s (540), resumed from runs/humanoid_expert
 #                                    # (HX_INIT; carry it), into $OUT/humanoid_expert/; HX_ARGS: more flags
 #   bash bench/run_all.sh humanoid-check   # that expert: speed and falls, oracle-steered success (medium, large,
-#                                    # giant), the 1M humanoidmaze-medium-navigate collection beside ogbench's loop (~9 min)
+#                                    # giant; medium and large also in ogbench's env), the 1M humanoidmaze-medium-navigate
+#                                    # collection beside ogbench's loop (~9 min)
 #   bash bench/run_all.sh fused      # bar 2: the frozen passes as fused kernels, alone and in the update, then a profile (~8 min)
 #   bash bench/run_all.sh train      # bar 2: TRAIN_CONFIGS beside the host loop, then a kernel profile (PROFILE_OPTIONS, e.g. foldout; default: the default program) (~4 min)
 #   bash bench/run_all.sh precision  # bfloat16's float32 ends: error at trained scale and updates/s, beside OLD's program (~7 min)
@@ -134,6 +135,8 @@ if [ "${1:-}" = humanoid-check ]; then
   export MJX_GCRL_HUMANOID_EXPERT=${MJX_GCRL_HUMANOID_EXPERT:-runs/humanoid_expert/humanoid_expert.npz}
   run 120 bench/bench_expert.py --body humanoid --envs 1024 --steps 1000 --physics train
   run 200 bench/bench_oracle.py --body humanoid --layouts medium large giant --episodes "${HX_EPISODES:-20}"
+  # the same policy in ogbench's own env (its C engine, a CPU loop, ~700 env steps/s): one episode per task
+  run 90 bench/bench_oracle.py --body humanoid --engine ogbench --layouts medium large --episodes "${HX_OGB_EPISODES:-1}"
   run 250 bench/bench_collect.py --dataset humanoidmaze-medium-navigate --walls local --ogbench-steps 2000 --repeats 1
   fold
   exit
