@@ -88,6 +88,11 @@ def log_progress(csv_path: str, row: dict, header: list | None, log=print, echo:
     return header
 
 
+# On a 2-core CPU the humanoid's PPO hung at 64 envs (after 80 iterations) and at 256 (in its
+# first chunk); the tests' 4 envs never have. Wider runs on a small CPU get a warning.
+CPU_ENVS_WARN = 8
+
+
 def train(cfg: ExpertTrainConfig, env=None, log=print) -> dict:
     """Run PPO on `env` (default: the ant's `DirectionEnv(cfg.env)`); returns the last
     chunk's metrics. Safe to interrupt at any point."""
@@ -121,6 +126,10 @@ def train(cfg: ExpertTrainConfig, env=None, log=print) -> dict:
     log(f'PPO on {jax.devices()[0].device_kind}: {cfg.ppo.num_envs} envs x {cfg.ppo.unroll_length} steps = '
         f'{per_iter:,} env steps per iteration, {cfg.chunk_iterations} iterations per line; '
         f'the first line waits for compilation')
+    if jax.default_backend() == 'cpu' and cfg.ppo.num_envs > CPU_ENVS_WARN and (os.cpu_count() or 1) <= 4:
+        log(f'warning: {cfg.ppo.num_envs} envs on a {os.cpu_count()}-core CPU: a run this wide has hung here for good '
+            "in jaxlib's batched LAPACK Cholesky (MJX's solver), whose batch waits for XLA's CPU thread pool from "
+            f'inside it; use {CPU_ENVS_WARN} envs or fewer on this machine, or a GPU')
 
     def save():
         it = int(ts.iteration)
