@@ -44,11 +44,10 @@ def evaluate_run(run_dir: str, eval_episodes: int | None = None, step: int | Non
                  ogbench: bool = False, value_maps: bool = False) -> dict:
     cfg, tr, states, step, keys = restore_run(run_dir, eval_episodes, step)
     if value_maps:
-        agent = _value_map_agent(cfg, tr, states)
-        save_value_grids(cfg, tr, agent, step, os.path.join(run_dir, f'value-maps-{step}.npz'))
-        for t, goal in enumerate(np.asarray(tr.env.task_goal), 1):
-            plots.save_value_map(os.path.join(run_dir, f'value-task{t}-{step}.png'), agent, tr.env.maze, goal,
-                                 title=f'{cfg.env} {cfg.agent} task{t}, step {step}')
+        grids = save_value_grids(cfg, tr, _value_map_agent(cfg, tr, states), step,
+                                 os.path.join(run_dir, f'value-maps-{step}.npz'))
+        for t in range(1, tr.env.num_tasks + 1):
+            plots.draw_value_maps([grids], os.path.join(run_dir, f'value-task{t}-{step}.png'), tasks=(t,))
     if ogbench:
         ev = _ogbench_eval(cfg, tr, states)
     else:

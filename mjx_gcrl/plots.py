@@ -110,8 +110,8 @@ def draw_value_maps(paths, out: str, tasks=(1,)) -> str:
         if bad:
             raise ValueError(f'{p} has tasks 1-{len(g["values"])}, not {bad}')
     xs, ys = grids[0]['xs'], grids[0]['ys']
-    cells_w, cells_h = (xs[-1] - xs[0]) / MAZE_UNIT + 1, (ys[-1] - ys[0]) / MAZE_UNIT + 1  # about
-    w, h = 1 + 0.5 * cells_w, 0.5 * cells_h + 0.4
+    cells_w, cells_h = (xs[-1] - xs[0]) / MAZE_UNIT + 1, (ys[-1] - ys[0]) / MAZE_UNIT + 1
+    w, h = 1 + 0.5 * cells_w, 0.5 * cells_h + 0.4  # half an inch a cell, a colour bar and a title
     fig, axes = plt.subplots(len(tasks), len(grids), figsize=(w * len(grids), h * len(tasks)), squeeze=False)
     for r, t in enumerate(tasks):
         for c, g in enumerate(grids):
@@ -128,24 +128,6 @@ def draw_value_maps(paths, out: str, tasks=(1,)) -> str:
     with atomic_file(out) as f:
         f.write(buf.getvalue())
     return out
-
-
-def save_value_map(path: str, agent, maze: Maze, goal_xy, title: str = '', per_cell: int = 8) -> str:
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
-
-    v = value_map(agent, maze, goal_xy, per_cell)
-    xs, ys = grid_xy(maze, per_cell)
-    fig, ax = plt.subplots(figsize=(1 + 0.5 * maze.shape[1], 0.5 * maze.shape[0]))
-    im = ax.imshow(v, origin='lower', extent=(xs[0], xs[-1], ys[0], ys[-1]), cmap='viridis')
-    ax.contour(xs, ys, v, levels=15, colors='white', linewidths=0.5)
-    ax.plot(*np.asarray(goal_xy), marker='*', color='red', markersize=14)
-    ax.set_title(title or f'{maze.name}: V(s, g)')
-    fig.colorbar(im, ax=ax)
-    fig.savefig(path, dpi=100, bbox_inches='tight')
-    plt.close(fig)
-    return path
 
 
 def main(argv=None):

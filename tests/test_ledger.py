@@ -137,6 +137,16 @@ def test_protocol_value_maps_are_the_runs_and_drawn_side_by_side(runs, tmp_path)
         assert not np.allclose(np.nan_to_num(g['values'][0]), np.nan_to_num(seed1), atol=1e-4)
         assert not np.allclose(np.nan_to_num(g['values'][0]), np.nan_to_num(g['values'][4]), atol=1e-4)
         assert np.isnan(g['values'][0][0]).all()  # the outer wall
+    # eval.py's path: the same grids in the run directory, and one image per task
+    from mjx_gcrl.evaluate_run import evaluate_run
+    run_dir = os.path.join(runs['work'], 'custom_pointmaze-tiny-navigate_gcivl_seeds0-1')
+    with cheap_evaluation():
+        evaluate_run(run_dir, value_maps=True)
+    again = plots.load_value_grids(os.path.join(run_dir, 'value-maps-40.npz'))
+    np.testing.assert_array_equal(again['values'], grids[0]['values'])
+    for t in range(1, 6):
+        with open(os.path.join(run_dir, f'value-task{t}-40.png'), 'rb') as f:
+            assert f.read(8) == b'\x89PNG\r\n\x1a\n'
     png = os.path.join(runs['out'], 'value_maps_pointmaze-tiny-navigate.png')
     from PIL import Image
     with Image.open(png) as im:
