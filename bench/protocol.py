@@ -12,8 +12,9 @@ share one dataset, collected once on the device into --dataset-dir if it is miss
 run as two jobs per agent (seeds 0-3, then 4-7; seed k trains as a single-seed run of seed k
 would), and the report merges them into one 8-seed row; `auto` gives each agent the most
 seeds whose job fits the budget alone. An agent's later jobs of the same size in one call
-reuse its compiled programs. --done DIR skips the jobs whose
-summary is already under DIR (results/), so a later call goes on where the last one ended.
+reuse its compiled programs. --done DIR skips the seeds whose
+summaries are already under DIR (results/), so a later call goes on where the last one ended:
+a job whose seeds are partly done (an earlier call ran a smaller job) trains only the rest.
 --time-budget-s starts a job only if its estimate (ESTIMATE: measured H100 rates) fits what
 is left; the jobs that do not fit are listed in the table as left for a later call. Once a job
 has finished, later estimates are scaled by the largest ratio of measured to estimated time of
@@ -122,9 +123,24 @@ def done_jobs(done_dir: str | None, cfg: TrainConfig) -> list[dict]:
             and s['updates'] == cfg.train_steps]
 
 
-def is_done(job: Job, done: list[dict]) -> bool:
-    want = set(range(job.seed, job.seed + job.seeds))
-    return any(s['dataset'] == job.dataset and s['agent'] == job.agent and want <= set(s['seeds']) for s in done)
+def remaining(job: Job, done: list[dict]) -> list[Job]:
+    """The seeds of job that no summary in done has (for its dataset and agent, over all of
+    them), as jobs of consecutive seeds; [] when every seed is done. A call short of time that
+    ran seeds 0-1 leaves a later call's job of seeds 0-3 with seeds 2-3, never a second seed 0
+    (the report refuses a seed twice)."""
+    have = set()
+    for s in done:
+        if s['dataset'] == job.dataset and s['agent'] == job.agent:
+            have |= set(s['seeds'])
+    runs = []
+    for k in range(job.seed, job.seed + job.seeds):
+        if k in have:
+            continue
+        if runs and runs[-1][-1] == k - 1:
+            runs[-1].append(k)
+        else:
+            runs.append([k])
+    return [Job(job.dataset, job.agent, r[0], len(r)) for r in runs]
 
 
 def value_maps(job: Job, run_dir: str, out: str, pairs, protocol_name: str, log) -> None:
@@ -210,50 +226,52 @@ def main(argv=None, log=print):
               ['dataset', 'agent', 'seeds', 'updates', 'success % (mean +- std over seeds)', 'per task %',
                'curve % (every evaluation)', 'wall s (compile)', 'seed-upd/s', 'status'], rows, 'protocol.md')
 
-    for job in jobs:
-        cfg = dataclasses.replace(base, env=job.dataset, agent=job.agent, seed=job.seed, seeds=job.seeds,
-                                  run_dir=os.path.join(a.work_dir, f'{a.protocol}_{job.name}'))
-        have_data = job.dataset in collected or os.path.isfile(
-            os.path.join(a.dataset_dir, collect.file_stem(job.dataset) + '.npz'))
-        programs = (job.dataset, job.agent, job.seeds)  # what a Trainer compiles for (runner.trainer_for)
-        seeds_txt = f'{job.seed}-{job.seed + job.seeds - 1}'
-        if is_done(job, done):
-            rows.append([job.dataset, job.agent, seeds_txt, '', '', '', '', '', '', f'done before (in {a.done})'])
-            continue
-        est_h100 = estimate_s(job, cfg, have_data, programs in compiled, sharding.mesh_size(cfg.devices, job.seeds))
-        est = est_h100 * (max(ratios) if ratios else 1.0)
-        left = None if a.time_budget_s is None else a.time_budget_s - (time.perf_counter() - t_start)
-        if left is not None and est > left:
-            rows.append([job.dataset, job.agent, seeds_txt, '', '', '', '', '', '',
-                         f'left for a later call (estimate {est:.0f} s, {max(left, 0):.0f} s left)'])
-            log(f'{job.name}: estimate {est:.0f} s > {left:.0f} s left; left for a later call')
-            continue
-        if os.path.isdir(cfg.run_dir):
-            shutil.rmtree(cfg.run_dir)  # a run cut off by an earlier call's limit: start it again
-        log(f'{job.name}: starting' + ('' if left is None else f' (estimate {est:.0f} s, {left:.0f} s left)'))
-        t_job = time.perf_counter()
-        train_run(cfg, log=lambda msg, n=job.name: log(f'{n}: {msg}'), source='bench/protocol.py')
-        ratios.append((time.perf_counter() - t_job) / est_h100)
-        collected.add(job.dataset)
-        compiled.add(programs)
-        summary = ledger.load_summary(os.path.join(cfg.run_dir, ledger.SUMMARY_FILE))
-        if out:
-            os.makedirs(os.path.join(out, 'ledger'), exist_ok=True)
-            path = os.path.join(out, 'ledger', f'{a.protocol}_{job.name}.json')
-            atomic_write(path, ledger.dumps(summary, path))
-        if out and a.value_maps and job.seed == 0:
-            value_maps(job, cfg.run_dir, out, pairs, a.protocol, log)
-        updates, success = ledger.success_table(summary)
-        final = success[-1].mean(-1)
-        wall = summary['wall_clock_s']
-        rate = job.seeds * a.train_steps / wall['train'] if wall.get('train') else float('nan')
-        rows.append([job.dataset, job.agent, seeds_txt, f'{int(updates[-1]):,}',
-                     f'{100 * final.mean():.1f} +- {100 * final.std():.1f}',
-                     ' '.join(f'{100 * x:.0f}' for x in success[-1].mean(0)),
-                     ' '.join(f'{100 * x:.0f}' for x in success.mean((1, 2))),
-                     f'{wall["total"]:.0f} ({wall["compile"] if wall["compile"] is not None else "-"})',
-                     f'{rate:,.0f}', 'done'])
-        write_table()  # after every job: a call cut off at its limit keeps the jobs that finished
+    for planned in jobs:
+        todo = remaining(planned, done)
+        if not todo:
+            rows.append([planned.dataset, planned.agent, f'{planned.seed}-{planned.seed + planned.seeds - 1}',
+                         '', '', '', '', '', '', f'done before (in {a.done})'])
+        for job in todo:
+            cfg = dataclasses.replace(base, env=job.dataset, agent=job.agent, seed=job.seed, seeds=job.seeds,
+                                      run_dir=os.path.join(a.work_dir, f'{a.protocol}_{job.name}'))
+            have_data = job.dataset in collected or os.path.isfile(
+                os.path.join(a.dataset_dir, collect.file_stem(job.dataset) + '.npz'))
+            programs = (job.dataset, job.agent, job.seeds)  # what a Trainer compiles for (runner.trainer_for)
+            seeds_txt = f'{job.seed}-{job.seed + job.seeds - 1}'
+            est_h100 = estimate_s(job, cfg, have_data, programs in compiled, sharding.mesh_size(cfg.devices, job.seeds))
+            est = est_h100 * (max(ratios) if ratios else 1.0)
+            left = None if a.time_budget_s is None else a.time_budget_s - (time.perf_counter() - t_start)
+            if left is not None and est > left:
+                rows.append([job.dataset, job.agent, seeds_txt, '', '', '', '', '', '',
+                             f'left for a later call (estimate {est:.0f} s, {max(left, 0):.0f} s left)'])
+                log(f'{job.name}: estimate {est:.0f} s > {left:.0f} s left; left for a later call')
+                continue
+            if os.path.isdir(cfg.run_dir):
+                shutil.rmtree(cfg.run_dir)  # a run cut off by an earlier call's limit: start it again
+            log(f'{job.name}: starting' + ('' if left is None else f' (estimate {est:.0f} s, {left:.0f} s left)'))
+            t_job = time.perf_counter()
+            train_run(cfg, log=lambda msg, n=job.name: log(f'{n}: {msg}'), source='bench/protocol.py')
+            ratios.append((time.perf_counter() - t_job) / est_h100)
+            collected.add(job.dataset)
+            compiled.add(programs)
+            summary = ledger.load_summary(os.path.join(cfg.run_dir, ledger.SUMMARY_FILE))
+            if out:
+                os.makedirs(os.path.join(out, 'ledger'), exist_ok=True)
+                path = os.path.join(out, 'ledger', f'{a.protocol}_{job.name}.json')
+                atomic_write(path, ledger.dumps(summary, path))
+            if out and a.value_maps and job.seed == 0:
+                value_maps(job, cfg.run_dir, out, pairs, a.protocol, log)
+            updates, success = ledger.success_table(summary)
+            final = success[-1].mean(-1)
+            wall = summary['wall_clock_s']
+            rate = job.seeds * a.train_steps / wall['train'] if wall.get('train') else float('nan')
+            rows.append([job.dataset, job.agent, seeds_txt, f'{int(updates[-1]):,}',
+                         f'{100 * final.mean():.1f} +- {100 * final.std():.1f}',
+                         ' '.join(f'{100 * x:.0f}' for x in success[-1].mean(0)),
+                         ' '.join(f'{100 * x:.0f}' for x in success.mean((1, 2))),
+                         f'{wall["total"]:.0f} ({wall["compile"] if wall["compile"] is not None else "-"})',
+                         f'{rate:,.0f}', 'done'])
+            write_table()  # after every job: a call cut off at its limit keeps the jobs that finished
     write_table()
     return rows
 

@@ -112,6 +112,22 @@ def test_protocol_runner_pairs_the_agents_and_goes_on_where_it_ended(runs, tiny_
     later = protocol.main(runs['args'] + ['--agents', 'pi-gcivl', '--seeds-per-job', '1', '--time-budget-s', '1'],
                           log=lambda *_: None)
     assert [r[2] for r in later] == ['0-0', '1-1'] and all(r[-1].startswith('left for a later call') for r in later)
+    # seeds 0-1 done, then a call of 4 seeds in one job: it plans seeds 2-3 alone, never seed 0 twice
+    part = protocol.main(runs['args'] + ['--agents', 'gcivl', '--seeds', '4', '--seeds-per-job', '4',
+                                         '--time-budget-s', '1', '--done', os.path.join(out, 'ledger')],
+                         log=lambda *_: None)
+    assert [r[2] for r in part] == ['2-3'] and part[0][-1].startswith('left for a later call')
+
+
+def test_protocol_plans_only_the_seeds_not_done():
+    job = protocol.Job('pointmaze-medium-navigate', 'hiql', 0, 8)
+    done = [dict(dataset=job.dataset, agent='hiql', seeds=[0, 1]), dict(dataset=job.dataset, agent='hiql', seeds=[3]),
+            dict(dataset=job.dataset, agent='pi-hiql', seeds=[2, 4]),          # another agent's seeds
+            dict(dataset='pointmaze-large-stitch', agent='hiql', seeds=[4])]   # another dataset's
+    assert protocol.remaining(job, done) == [protocol.Job(job.dataset, 'hiql', 2, 1),
+                                             protocol.Job(job.dataset, 'hiql', 4, 4)]
+    assert protocol.remaining(protocol.Job(job.dataset, 'hiql', 0, 2), done) == []
+    assert protocol.remaining(job, []) == [job]
 
 
 def test_protocol_value_maps_are_the_runs_and_drawn_side_by_side(runs, tmp_path):
