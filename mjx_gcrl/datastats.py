@@ -12,7 +12,8 @@ unless --maze names it.
 Per file: episodes and their lengths; the free cells visited; per episode, the mean step
 length |xy[t+1] - xy[t]| (steps across an episode boundary are never counted), the mean
 action norm, the fraction of action components at the +-1 clip, the net displacement
-|xy[last] - xy[0]|, the path length and the distinct cells visited; and how far the episodes'
+|xy[last] - xy[0]|, the path length, the distinct cells visited and the jumps (steps
+longer than a quarter cell: teleports); and how far the episodes'
 start cells are from uniform over the free cells (total variation).
 
 Two files: each per-episode statistic's means and their difference in standard errors
@@ -43,7 +44,12 @@ EPISODE_STATS = (
     ('net', 'net displacement'),
     ('path', 'path length'),
     ('cells', 'distinct cells'),
+    ('jumps', 'teleport jumps'),
 )
+
+# A step longer than this (a quarter cell) is a jump: a teleport. No body moves that far in
+# one env step (the point at most 0.28).
+JUMP = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,6 +118,7 @@ def dataset_stats(path: str, maze: str | None = None) -> Stats:
         steps = np.linalg.norm(np.diff(p, axis=0), axis=1)
         per['step'][e] = steps.mean() if len(steps) else 0.0
         per['path'][e] = steps.sum()
+        per['jumps'][e] = np.count_nonzero(steps > JUMP)
         per['net'][e] = np.linalg.norm(p[-1] - p[0])
         per['action_norm'][e] = np.linalg.norm(act[a:b + 1], axis=1).mean()
         per['clipped'][e] = np.mean(np.abs(act[a:b + 1]) >= 1.0 - 1e-6)

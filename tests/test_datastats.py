@@ -31,6 +31,7 @@ def test_statistics_by_hand(tmp_path):
     np.testing.assert_allclose(p['action_norm'], [0.5, (1 + np.sqrt(2) + np.sqrt(0.08)) / 3], rtol=1e-6)
     np.testing.assert_allclose(p['clipped'], [1 / 6, 3 / 6])
     np.testing.assert_array_equal(p['cells'], [2, 1])
+    np.testing.assert_array_equal(p['jumps'], [0, 1])  # the step of length sqrt(1.25) > 1
     np.testing.assert_array_equal(s.occupancy, [[2, 0, 0, 1, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0, 0, 3]])
     assert s.cells_visited == 3
     # starts in cells 0 and 7 of 8: TV from uniform = 0.5 * (2 * (1/2 - 1/8) + 6 * 1/8)
