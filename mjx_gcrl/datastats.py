@@ -31,6 +31,7 @@ import dataclasses
 import math
 import sys
 
+import jax.numpy as jnp
 import numpy as np
 
 from mjx_gcrl import collect, datafiles
@@ -130,12 +131,8 @@ def dataset_stats(path: str, maze: str | None = None) -> Stats:
 
 
 def _cells(m: mazes.Maze, xy: np.ndarray) -> np.ndarray:
-    """Free-cell index of each xy (OGBench's xy -> cell rule), -1 inside walls or outside."""
-    i = np.floor((xy[:, 1] + mazes.OFFSET + 0.5 * mazes.MAZE_UNIT) / mazes.MAZE_UNIT).astype(np.int64)
-    j = np.floor((xy[:, 0] + mazes.OFFSET + 0.5 * mazes.MAZE_UNIT) / mazes.MAZE_UNIT).astype(np.int64)
-    h, w = m.shape
-    inside = (i >= 0) & (i < h) & (j >= 0) & (j < w)
-    return np.where(inside, m.cell_index[np.clip(i, 0, h - 1), np.clip(j, 0, w - 1)], -1)
+    """Free-cell index of each xy (OGBench's xy -> cell rule, `mazes.cell_of`); -1 inside walls."""
+    return np.asarray(mazes.cell_of(mazes.tables(m), jnp.asarray(xy, jnp.float32)))
 
 
 @dataclasses.dataclass(frozen=True)
