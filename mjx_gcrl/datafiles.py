@@ -116,13 +116,19 @@ def _check_finite(arrays: Mapping[str, np.ndarray]) -> None:
                                f'{bad_rows.size} rows (first: row {rows[0]}).')
 
 
+def episode_bounds(terminals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(first, last) row of each episode, an episode ending at each terminal (a validated
+    file's last row is one)."""
+    ends = np.flatnonzero(np.asarray(terminals).astype(bool))
+    return np.concatenate([[0], ends[:-1] + 1]).astype(ends.dtype), ends
+
+
 def _check_episodes(terminals: np.ndarray) -> None:
     term = terminals.astype(bool)
     if not term[-1]:
         raise DatasetError(f"the last 'terminals' entry (row {term.size - 1}) is not True: the "
                            'final episode is cut off (the file is incomplete).')
-    ends = np.flatnonzero(term)
-    starts = np.concatenate([[0], ends[:-1] + 1])
+    starts, ends = episode_bounds(term)
     short = np.flatnonzero(ends - starts + 1 < 2)
     if short.size:
         e = short[0]

@@ -97,13 +97,6 @@ def maze_of(path: str) -> str:
         raise ValueError(f'{path}: cannot tell its maze from its name ({e}); name it with --maze') from None
 
 
-def episode_bounds(terminals: np.ndarray) -> np.ndarray:
-    """[E, 2] (first, last) row of each episode of a validated file (its last row is a terminal)."""
-    ends = np.flatnonzero(np.asarray(terminals) > 0)
-    starts = np.concatenate([[0], ends[:-1] + 1])
-    return np.stack([starts, ends], 1)
-
-
 def dataset_stats(path: str, maze: str | None = None) -> Stats:
     arrays = datafiles.load_npz(path)
     maze = maze or maze_of(path)
@@ -111,13 +104,13 @@ def dataset_stats(path: str, maze: str | None = None) -> Stats:
     xy = np.asarray(arrays['observations'][:, :2], np.float64)
     act = np.asarray(arrays['actions'], np.float64)
     cells = _cells(m, xy)
-    bounds = episode_bounds(arrays['terminals'])
+    bounds = np.stack(datafiles.episode_bounds(arrays['terminals']), 1)
     per = {k: np.zeros(len(bounds)) for k, _ in EPISODE_STATS}
     occupancy = np.zeros((len(bounds), m.num_free), np.int64)
     for e, (a, b) in enumerate(bounds):
         p = xy[a:b + 1]
         steps = np.linalg.norm(np.diff(p, axis=0), axis=1)
-        per['step'][e] = steps.mean() if len(steps) else 0.0
+        per['step'][e] = steps.mean()  # a validated episode has at least one step
         per['path'][e] = steps.sum()
         per['jumps'][e] = np.count_nonzero(steps > JUMP)
         per['net'][e] = np.linalg.norm(p[-1] - p[0])
