@@ -371,3 +371,21 @@ def test_commit_when_git_is_missing_or_named(monkeypatch):
     assert ledger.git_commit() == (None, None)
     monkeypatch.setenv('MJX_GCRL_COMMIT', 'abc123')
     assert ledger.git_commit() == ('abc123', None)
+
+
+def test_committed_summaries_make_the_docs_table(monkeypatch):
+    """The summaries committed under results/ load and merge (no seed twice), every one of
+    protocol 100k holds its protocol's evaluations, and docs/results/results.md is the table
+    they make: a summary committed without regenerating the docs fails here."""
+    monkeypatch.chdir(ROOT)  # the table names its files as the command was given them
+    loaded = report.load(['results'])
+    hundred_k = [s for _, s in loaded if s['protocol'] == '100k']
+    assert hundred_k, 'no protocol-100k summary under results/'
+    for s in hundred_k:
+        assert [e['updates'] for e in s['evaluations']] == [25_000, 50_000, 75_000, 100_000], s['dataset']
+        assert s['eval_episodes'] == 50 and s['config_changes']['agent'] == {} and s['dtype'] == 'float32'
+        assert all(np.shape(e['success']) == (len(s['seeds']), 5) for e in s['evaluations'])
+    with open(os.path.join('docs', 'results', 'results.md')) as f:
+        docs = f.read()
+    assert report.table_md(report.merge(loaded)) == docs, \
+        'docs/results/results.md is stale: python -m mjx_gcrl.report results/ --out docs/results'
