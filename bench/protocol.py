@@ -56,8 +56,12 @@ ROWS = {
 # fewer seeds slower per seed (x (seeds/4)^0.3); seconds of one evaluation of 4 seeds (5 tasks
 # x 50 episodes x 1000 steps; 8.6 s for one point seed, whose steps are too small to fill the
 # GPU), of an agent's compiles (once per process: its later jobs reuse them) and of a collection.
+# Compiles and the point collection as the ledger's first jobs measured them (results/100k: 83 s
+# and 95 s of compiles, 45 s for the 1M-transition collection with its own compile); with them,
+# the estimates of those jobs are 491 s (HIQL, 4 seeds, collection included: measured 491 s) and
+# 388 s (Pi-HIQL, 2 seeds: measured 408 s).
 ESTIMATE = dict(rate={'hiql': 1300, 'pi-hiql': 900, 'gcivl': 2100, 'pi-gcivl': 1800},
-                eval_s={'point': 12, 'ant': 40}, compile_s=60, collect_s={'point': 30, 'ant': 70})
+                eval_s={'point': 12, 'ant': 40}, compile_s=90, collect_s={'point': 45, 'ant': 70})
 
 
 @dataclasses.dataclass(frozen=True)

@@ -31,6 +31,24 @@
 set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 OUT=${OUT:-bench/out}; mkdir -p "$OUT"; export OUT
+# every dependency of pyproject.toml installed, or a message naming those that are not (the device has no network:
+# build their wheels on a machine that has, and install them there)
+python3 - <<'PY' || exit 1
+import importlib.metadata as md, re, sys, tomllib
+deps = tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']
+missing = []
+for dep in deps:
+    try:
+        md.version(re.split(r'[<>=!~\[; ]', dep)[0])
+    except md.PackageNotFoundError:
+        missing.append(dep)
+if missing:
+    sys.exit('bench/run_all.sh: not installed: ' + ', '.join(missing) + " (pyproject.toml's dependencies)")
+PY
+# compiled programs kept on disk (runs/ stays on a warm device machine between calls): a later call's same programs
+# load instead of compiling (a 2-seed Pi-HIQL job's compiles, 95 s -> 34 s on an H100). Compile seconds that benchmarks
+# table then read low; JAX_COMPILATION_CACHE_DIR= (empty) turns the cache off
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR-$PWD/runs/xla_cache}
 # the device tool brings back 8 files at most: `fold` moves each step's tables into tables.md as it ends
 fold() { for f in "$OUT"/*.md; do case "$f" in "$OUT/tables.md"|"$OUT/reference.md") ;;
            *) { cat "$f"; echo; rm "$f"; } >> "$OUT/tables.md";; esac; done
