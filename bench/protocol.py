@@ -23,7 +23,8 @@ seeds split over the visible GPUs (TrainConfig.devices 0), and the estimate divi
 
 --value-maps: on a point maze, each job holding seed 0 of an agent with a state-value net
 also writes that seed's value maps (every task's goal) to $OUT/value_maps/ once it ends, and
-once every agent of the comparison has them, draws them side by side, task 1, into
+once every agent of the comparison has them (this call's, or an earlier call's committed
+under --done, e.g. results/100k/value_maps/), draws them side by side, task 1, into
 $OUT/value_maps_DATASET.png (`python -m mjx_gcrl.plots` draws them again from the files).
 """
 
@@ -147,24 +148,39 @@ def remaining(job: Job, done: list[dict]) -> list[Job]:
     return [Job(job.dataset, job.agent, r[0], len(r)) for r in runs]
 
 
-def value_maps(job: Job, run_dir: str, out: str, pairs, protocol_name: str, log) -> None:
+def _committed_file(done_dir: str | None, filename: str) -> str | None:
+    """done_dir's file of that name, at any depth (results/100k/value_maps/...), or None."""
+    for root, dirs, files in os.walk(done_dir) if done_dir and os.path.isdir(done_dir) else ():
+        dirs.sort()
+        if filename in files:
+            return os.path.join(root, filename)
+    return None
+
+
+def value_maps(job: Job, run_dir: str, out: str, pairs, protocol_name: str, log, done_dir: str | None = None) -> None:
     """Seed 0's value maps of a finished job into out/value_maps/; the pair's figure once
-    every agent of job's comparison has its file. Skipped, with a line, where there is no
-    map to draw (not a point maze, no value net) or no matplotlib."""
+    every agent of job's comparison has its file, in out/value_maps/ or committed under
+    done_dir (an earlier call's). Skipped, with a line, where there is no map to draw (not a
+    point maze, no value net) or no matplotlib."""
     from mjx_gcrl import plots
     from mjx_gcrl.evaluate_run import value_grids_of_run
 
     folder = os.path.join(out, 'value_maps')
     os.makedirs(folder, exist_ok=True)
-    name = lambda agent: os.path.join(folder, f'{protocol_name}_{job.dataset}_{agent}.npz')  # noqa: E731
+    filename = lambda agent: f'{protocol_name}_{job.dataset}_{agent}.npz'  # noqa: E731
     try:
-        value_grids_of_run(run_dir, name(job.agent))
+        value_grids_of_run(run_dir, os.path.join(folder, filename(job.agent)))
     except ValueError as e:
         log(f'{job.name}: no value maps ({e})')
         return
+
+    def find(agent):
+        here = os.path.join(folder, filename(agent))
+        return here if os.path.isfile(here) else _committed_file(done_dir, filename(agent))
+
     for dataset, agents in pairs:
-        files = [name(agent) for agent in agents]
-        if dataset == job.dataset and job.agent in agents and all(os.path.isfile(f) for f in files):
+        files = [find(agent) for agent in agents]
+        if dataset == job.dataset and job.agent in agents and all(files):
             try:
                 path = plots.draw_value_maps(files, os.path.join(out, f'value_maps_{dataset}.png'))
                 log(f'{job.name}: value maps of {", ".join(agents)} drawn in {path}')
@@ -264,7 +280,7 @@ def main(argv=None, log=print):
                 path = os.path.join(out, 'ledger', f'{a.protocol}_{job.name}.json')
                 atomic_write(path, ledger.dumps(summary, path))
             if out and a.value_maps and job.seed == 0:
-                value_maps(job, cfg.run_dir, out, pairs, a.protocol, log)
+                value_maps(job, cfg.run_dir, out, pairs, a.protocol, log, a.done)
             updates, success = ledger.success_table(summary)
             final = success[-1].mean(-1)
             wall = summary['wall_clock_s']

@@ -181,6 +181,29 @@ def test_protocol_value_maps_are_the_runs_and_drawn_side_by_side(runs, tmp_path)
         plots.main([str(tmp_path / 'none.npz'), '--out', out])
 
 
+def test_value_maps_pair_with_an_earlier_calls_committed_file(runs, tmp_path):
+    """A later call holding one agent's seed 0 draws the pair with the other agent's grids
+    committed under --done (an earlier call's); without them it draws nothing."""
+    from PIL import Image
+    pairs = [('pointmaze-tiny-navigate', ('gcivl', 'pi-gcivl'))]
+    job = protocol.Job('pointmaze-tiny-navigate', 'pi-gcivl', 0, 2)
+    run_dir = os.path.join(runs['work'], 'custom_pointmaze-tiny-navigate_pi-gcivl_seeds0-1')
+    with Image.open(os.path.join(runs['out'], 'value_maps_pointmaze-tiny-navigate.png')) as im:
+        pair_size = im.size  # the first call's figure, both agents
+    lines = []
+    protocol.value_maps(job, run_dir, str(tmp_path / 'alone'), pairs, 'custom', lines.append, str(tmp_path / 'none'))
+    assert not os.path.exists(tmp_path / 'alone' / 'value_maps_pointmaze-tiny-navigate.png') and not lines
+    done = tmp_path / 'results' / 'custom' / 'value_maps'
+    done.mkdir(parents=True)
+    name = 'custom_pointmaze-tiny-navigate_gcivl.npz'
+    with open(os.path.join(runs['out'], 'value_maps', name), 'rb') as f:
+        (done / name).write_bytes(f.read())
+    protocol.value_maps(job, run_dir, str(tmp_path / 'later'), pairs, 'custom', lines.append, str(tmp_path / 'results'))
+    assert lines and 'gcivl, pi-gcivl' in lines[0]
+    with Image.open(tmp_path / 'later' / 'value_maps_pointmaze-tiny-navigate.png') as im:
+        assert abs(im.size[0] - pair_size[0]) < 20 and abs(im.size[1] - pair_size[1]) < 20, (im.size, pair_size)
+
+
 def test_jobs_order_and_estimates():
     jobs = protocol.jobs_for([('pointmaze-medium-navigate', ('hiql', 'pi-hiql'))], 8, 4)
     assert [(j.agent, j.seed, j.seeds) for j in jobs] == [('hiql', 0, 4), ('pi-hiql', 0, 4), ('hiql', 4, 4),
