@@ -61,7 +61,12 @@ ROWS = {
 # and 95 s of compiles, 45 s for the 1M-transition collection with its own compile); with them,
 # the estimates of those jobs are 491 s (HIQL, 4 seeds, collection included: measured 491 s) and
 # 388 s (Pi-HIQL, 2 seeds: measured 408 s).
+# bfloat16 (--dtype bfloat16, row 7's and, once it shows the same success, later rows'): Pi-HIQL's
+# 8-seed 2,320 seed-updates/s (docs/BENCHMARKS.md, fused kernels) taken back to 4 seeds by the
+# same (seeds/4)^0.3; the agents without a bfloat16 figure keep their float32 rate, which the
+# call's measured/estimated ratio then corrects.
 ESTIMATE = dict(rate={'hiql': 1300, 'pi-hiql': 900, 'gcivl': 2100, 'pi-gcivl': 1800},
+                rate_bfloat16={'pi-hiql': 1880},
                 eval_s={'point': 12, 'ant': 40}, compile_s=90, collect_s={'point': 45, 'ant': 70})
 
 
@@ -109,7 +114,8 @@ def estimate_s(job: Job, cfg: TrainConfig, collected: bool, compiled: bool, devi
     body = job.dataset.split('maze-')[0]
     n_evals = -(-cfg.train_steps // cfg.eval_interval)
     per_device = job.seeds / devices
-    rate = ESTIMATE['rate'][job.agent] * min(1.0, (per_device / 4) ** 0.3)
+    rates = ESTIMATE['rate'] | (ESTIMATE['rate_bfloat16'] if cfg.dtype == 'bfloat16' else {})
+    rate = rates[job.agent] * min(1.0, (per_device / 4) ** 0.3)
     return (0 if collected else ESTIMATE['collect_s'][body]) + (0 if compiled else ESTIMATE['compile_s']) \
         + per_device * cfg.train_steps / rate + n_evals * ESTIMATE['eval_s'][body] * max(per_device / 4, 0.5)
 

@@ -2,6 +2,7 @@
 (table arithmetic, curves, merging of seeds, refusal of bad input)."""
 
 import copy
+import dataclasses
 import csv
 import importlib.util
 import json
@@ -218,6 +219,12 @@ def test_jobs_order_and_estimates():
     # 4 seeds over 4 devices: one seed's work each, at one seed's (slower) rate
     assert protocol.estimate_s(jobs[1], cfg, True, True, devices=4) == pytest.approx(
         1e5 / (e['rate']['pi-hiql'] * 0.25 ** 0.3) + 4 * e['eval_s']['point'] * 0.5)
+    # bfloat16: Pi-HIQL at its own rate; HIQL, without one, at float32's
+    bf16 = dataclasses.replace(cfg, dtype='bfloat16')
+    assert protocol.estimate_s(jobs[1], bf16, True, True) == pytest.approx(
+        4e5 / e['rate_bfloat16']['pi-hiql'] + 4 * e['eval_s']['point'])
+    assert e['rate_bfloat16']['pi-hiql'] > 1.5 * e['rate']['pi-hiql']
+    assert protocol.estimate_s(jobs[0], bf16, True, True) == protocol.estimate_s(jobs[0], cfg, True, True)
     with pytest.raises(SystemExit, match='must divide'):
         protocol.jobs_for([('pointmaze-medium-navigate', ('hiql',))], 8, 3)
     rows = [pair for r in (1, 2, 3) for pair in protocol.ROWS[r]]
