@@ -46,8 +46,8 @@ if missing:
     sys.exit('bench/run_all.sh: not installed: ' + ', '.join(missing) + " (pyproject.toml's dependencies)")
 PY
 # compiled programs kept on disk (runs/ stays on a warm device machine between calls): a later call's same programs
-# load instead of compiling (a 2-seed Pi-HIQL job's compiles, 95 s -> 34 s on an H100). Compile seconds that benchmarks
-# table then read low; JAX_COMPILATION_CACHE_DIR= (empty) turns the cache off
+# load instead of compiling (a 2-seed Pi-HIQL job's compiles, 95 s -> 34 s on an H100). The compile seconds in the
+# benchmarks' tables then read low: JAX_COMPILATION_CACHE_DIR= (empty) turns the cache off
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR-$PWD/runs/xla_cache}
 # the device tool brings back 8 files at most: `fold` moves each step's tables into tables.md as it ends
 fold() { for f in "$OUT"/*.md; do case "$f" in "$OUT/tables.md"|"$OUT/reference.md") ;;

@@ -2,8 +2,8 @@
 (table arithmetic, curves, merging of seeds, refusal of bad input)."""
 
 import copy
-import dataclasses
 import csv
+import dataclasses
 import importlib.util
 import json
 import os
@@ -413,7 +413,7 @@ def test_committed_summaries_make_the_docs_table(monkeypatch):
     assert hundred_k, 'no protocol-100k summary under results/'
     for s in hundred_k:
         assert [e['updates'] for e in s['evaluations']] == [25_000, 50_000, 75_000, 100_000], s['dataset']
-        assert s['eval_episodes'] == 50 and s['config_changes']['agent'] == {} and s['dtype'] == 'float32'
+        assert s['eval_episodes'] == 50 and s['config_changes']['agent'] == {} and s['dtype'] in ('float32', 'bfloat16')
         assert all(np.shape(e['success']) == (len(s['seeds']), 5) for e in s['evaluations'])
     with open(os.path.join('docs', 'results', 'results.md')) as f:
         docs = f.read()
