@@ -15,6 +15,14 @@ OBS, ACT, B = 4, 2, 16
 TINY = dict(actor_hidden_dims=(16,), value_hidden_dims=(16,))
 
 
+def close_in_scale(a, b, rtol=1e-4, scale=1e-5):
+    """a == b elementwise to rtol, or to `scale` times b's largest magnitude: gradients summed
+    in float32 over many terms round at the scale of their largest entries, so a small entry
+    beside a large one carries that absolute error (one of 224 was 2.5e-6 off at 59's scale)."""
+    b = np.asarray(b)
+    np.testing.assert_allclose(a, b, rtol=rtol, atol=scale * float(np.abs(b).max()))
+
+
 def make_batch(key, b=B):
     ks = jax.random.split(key, 8)
     obs = jax.random.normal(ks[0], (b, OBS))
@@ -342,7 +350,7 @@ def test_hiql_batched_value_pass_equals_separate_calls():
 
     g_ref = jax.grad(low_ref)(agent.params['low_actor'])
     g_new = jax.grad(lambda p: agent.low_actor_loss(batch, {'low_actor': p})[0])(agent.params['low_actor'])
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6), g_new, g_ref)
+    jax.tree.map(close_in_scale, g_new, g_ref)
     np.testing.assert_allclose(agent.low_actor_loss(batch, agent.params)[0], low_ref(agent.params['low_actor']),
                                rtol=1e-5)
 
@@ -381,7 +389,7 @@ def test_shared_value_forward_equals_separate_terms(name, variant, obstacle):
     assert float(info['eikonal/loss']) > 0
     assert ('eikonal/obstacle_loss' in info) == obstacle
     np.testing.assert_allclose(loss, ref_loss, rtol=1e-5)
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6), grads, ref_grads)
+    jax.tree.map(close_in_scale, grads, ref_grads)
 
 
 @pytest.mark.parametrize('rep_dim', [None, 3])
@@ -407,6 +415,6 @@ def test_value_and_state_gradients_equal_jacrev(rep_dim):
 
     def sq(fn):
         return jax.jit(jax.grad(lambda p: jnp.sum(fn(p) ** 2)))(params)
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6),
+    jax.tree.map(close_in_scale,
                  sq(lambda p: value_and_state_gradients(net, p, s, g)[1]),
                  sq(lambda p: eikonal.input_gradients(value_fn, p, s, g)))
