@@ -30,12 +30,16 @@
 #                                    # evaluate it, published 1M figures beside (~9 min on 8 GPUs; ZOO_AGENTS, ZOO_STEPS)
 set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
+case "${1:-}" in
+  ""|ant|ant-train|eval|fused|humanoid|humanoid-check|humanoid-expert|ledger|precision|protocol|reference|scale|train|zoo) ;;
+  *) echo "bench/run_all.sh: unknown mode '$1'; the modes are in this script's header" >&2; exit 2;;
+esac
 OUT=${OUT:-bench/out}; mkdir -p "$OUT"; export OUT
 # every dependency of pyproject.toml installed, or a message naming those that are not (the device has no network:
 # build their wheels on a machine that has, and install them there)
-python3 - <<'PY' || exit 1
+python3 - "$(dirname "$0")/../pyproject.toml" <<'PY' || exit 1
 import importlib.metadata as md, re, sys, tomllib
-deps = tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']
+deps = tomllib.load(open(sys.argv[1], 'rb'))['project']['dependencies']
 missing = []
 for dep in deps:
     try:

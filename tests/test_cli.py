@@ -116,3 +116,22 @@ def test_every_agent_is_a_train_py_choice(monkeypatch):
     assert [c.agent for c in seen] == sorted(AGENTS)
     for cfg in seen:
         assert type(config.presets(config.check(cfg))[0]) is type(AGENTS[cfg.agent][1])
+
+
+def test_run_all_refuses_an_unknown_mode_and_names_missing_dependencies(tmp_path):
+    """bench/run_all.sh: a misspelt mode exits 2 before anything runs (it used to fall through
+    to the default set); a python without the project's dependencies is told which are missing."""
+    env = dict(os.environ, OUT=str(tmp_path / 'out'))
+    out = subprocess.run(['bash', 'bench/run_all.sh', 'protocl'], capture_output=True, text=True, cwd=ROOT,
+                         env=env, timeout=60)
+    assert out.returncode == 2 and "unknown mode 'protocl'" in out.stderr, (out.returncode, out.stderr)
+    assert not (tmp_path / 'out').exists()  # refused before anything is made
+    # a python3 that finds none of them: an empty site (-S -I: no site-packages, no PYTHONPATH)
+    shim = tmp_path / 'bin'
+    shim.mkdir()
+    (shim / 'python3').write_text(f'#!/bin/sh\nexec {sys.executable} -S -I "$@"\n')
+    (shim / 'python3').chmod(0o755)
+    env['PATH'] = f'{shim}:{env["PATH"]}'
+    out = subprocess.run(['bash', 'bench/run_all.sh', 'protocol'], capture_output=True, text=True, cwd=ROOT,
+                         env=env, timeout=60)
+    assert out.returncode == 1 and 'not installed: jax' in out.stderr and 'mujoco-mjx' in out.stderr, out.stderr
