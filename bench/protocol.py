@@ -37,7 +37,7 @@ import shutil
 import time
 
 from bench.common import table
-from mjx_gcrl import collect, ledger, sharding
+from mjx_gcrl import collect, config, ledger, sharding
 from mjx_gcrl.config import TrainConfig
 from mjx_gcrl.runner import atomic_write, train_run
 
@@ -115,6 +115,10 @@ def estimate_s(job: Job, cfg: TrainConfig, collected: bool, compiled: bool, devi
     n_evals = -(-cfg.train_steps // cfg.eval_interval)
     per_device = job.seeds / devices
     rates = ESTIMATE['rate'] | (ESTIMATE['rate_bfloat16'] if cfg.dtype == 'bfloat16' else {})
+    if job.agent not in rates or body not in ESTIMATE['eval_s']:
+        raise SystemExit(f'bench/protocol.py: no time estimate for {job.agent} on {job.dataset} (ESTIMATE has '
+                         f'{", ".join(sorted(rates))} on {", ".join(sorted(ESTIMATE["eval_s"]))} mazes): run it '
+                         'without --time-budget-s, with a number for --seeds-per-job')
     rate = rates[job.agent] * min(1.0, (per_device / 4) ** 0.3)
     return (0 if collected else ESTIMATE['collect_s'][body]) + (0 if compiled else ESTIMATE['compile_s']) \
         + per_device * cfg.train_steps / rate + n_evals * ESTIMATE['eval_s'][body] * max(per_device / 4, 0.5)
@@ -231,6 +235,12 @@ def main(argv=None, log=print):
         log_interval=a.log_interval, dtype=a.dtype, protocol=a.protocol, dataset_dir=a.dataset_dir,
         progress=False, checkpoint_interval_s=0, batch_size=a.batch_size, num_episodes=a.num_episodes,
         hidden_dims=tuple(a.hidden_dims) if a.hidden_dims else None, eval_episode_length=a.eval_episode_length)
+    for dataset, agents in pairs:  # the names first: a clear message before an estimate reads them
+        for agent in agents:
+            try:
+                config.check(dataclasses.replace(base, env=dataset, agent=agent))
+            except ValueError as e:
+                raise SystemExit(f'bench/protocol.py: {e}') from None
     if a.seeds_per_job == 'auto':
         if a.time_budget_s is None:
             raise SystemExit('--seeds-per-job auto sizes jobs to --time-budget-s: give one')

@@ -49,10 +49,18 @@ for dep in deps:
 if missing:
     sys.exit('bench/run_all.sh: not installed: ' + ', '.join(missing) + " (pyproject.toml's dependencies)")
 PY
-# compiled programs kept on disk (runs/ stays on a warm device machine between calls): a later call's same programs
+# compiled programs kept on disk (/tmp stays on a warm device machine between calls): a later call's same programs
 # load instead of compiling (a 2-seed Pi-HIQL job's compiles, 95 s -> 34 s on an H100). The compile seconds in the
 # benchmarks' tables then read low: JAX_COMPILATION_CACHE_DIR= (empty) turns the cache off
-export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR-$PWD/runs/xla_cache}
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR-/tmp/mjx_gcrl_xla_cache}
+# ...and carried to a fresh machine (bench/xla_cache.py; one path on every machine, which an entry's key names): the
+# tars of a carried .xla_cache/ unpack into it, and XLA_CACHE_BACK=1 packs its newest entries (15 MiB at most) into
+# $OUT/xla_cache.tar as the script ends, to keep in .xla_cache/ here (one of the 8 files that come back)
+if [ -n "$JAX_COMPILATION_CACHE_DIR" ]; then
+  [ -d .xla_cache ] && python3 "$(dirname "$0")/xla_cache.py" unpack .xla_cache "$JAX_COMPILATION_CACHE_DIR"
+  [ "${XLA_CACHE_BACK:-0}" = 1 ] && \
+    trap 'python3 "$(dirname "$0")/xla_cache.py" pack "$JAX_COMPILATION_CACHE_DIR" "$OUT/xla_cache.tar"' EXIT
+fi
 # the device tool brings back 8 files at most: `fold` moves each step's tables into tables.md as it ends
 fold() { for f in "$OUT"/*.md; do case "$f" in "$OUT/tables.md"|"$OUT/reference.md") ;;
            *) { cat "$f"; echo; rm "$f"; } >> "$OUT/tables.md";; esac; done

@@ -61,3 +61,73 @@ def test_train_config_specs():
     for wrapper in ('closed_call', 'eval_jaxpr'):
         assert op_scope(f'jit(_run_chunk)/vmap()/while/body/{wrapper}/transpose(jvp(GCActor))/MLP_0/add') == \
             'transpose(jvp(GCActor))'
+
+
+_COMPILE = '''
+import jax, jax.numpy as jnp
+jax.config.update('jax_persistent_cache_min_compile_time_secs', 0)
+hits = []
+jax.monitoring.register_event_listener(
+    lambda name, **kw: hits.append(name) if name == '/jax/compilation_cache/cache_hits' else None)
+f = jax.jit(lambda x: jnp.sin(x) @ x.T + jnp.cumsum(x, axis=0))
+f(jnp.ones((8, 8))).block_until_ready()
+print('hits', len(hits))
+'''
+
+
+def test_xla_cache_carries_compiles_to_a_fresh_cache(tmp_path):
+    """bench/xla_cache.py: a program compiled into one cache, packed and unpacked into an
+    empty one, is loaded there by a fresh process (a cache hit, not a compile); pack keeps the
+    newest entries within its bytes and writes no partial entry; unpack keeps entries it has
+    and refuses a member that is not a cache entry."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+    import tarfile
+
+    import pytest
+
+    from bench import xla_cache
+
+    def compile_in(cache):
+        env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PLATFORMS='cpu')
+        out = subprocess.run([sys.executable, '-c', _COMPILE], capture_output=True, text=True, env=env, timeout=120)
+        assert out.returncode == 0, out.stderr
+        return int(out.stdout.split('hits ')[-1])
+
+    # the fresh machine's cache sits at the same path (a key hashes the path, through XLA's
+    # autotune-cache option): here the cache is emptied and filled again from the tar
+    cache = tmp_path / 'cache'
+    assert compile_in(cache) == 0
+    n, size, left = xla_cache.pack(str(cache), str(tmp_path / 'c.tar'), 2 ** 30)
+    assert n >= 1 and size > 0 and left == 0
+    carried = tmp_path / 'carried'
+    carried.mkdir()
+    os.replace(tmp_path / 'c.tar', carried / 'h100.tar')
+    shutil.rmtree(cache)
+    assert xla_cache.unpack(str(carried), str(cache)) == (n, 0)
+    assert compile_in(cache) >= 1
+    assert xla_cache.unpack(str(carried), str(cache)) == (0, n)  # a second unpack adds nothing
+
+    # newest first, within the bytes; an entry's -atime travels with it
+    fake = tmp_path / 'fake'
+    fake.mkdir()
+    for i, (key, nbytes) in enumerate([('old', 150), ('mid', 300), ('new', 200)]):
+        for suffix in ('-cache', '-atime'):
+            (fake / f'{key}{suffix}').write_bytes(b'x' * (nbytes if suffix == '-cache' else 8))
+            os.utime(fake / f'{key}{suffix}', (1000 + i, 1000 + i))
+    (fake / 'xla_gpu_per_fusion_autotune_cache_dir').mkdir()  # XLA's own cache: not packed
+    out = tmp_path / 'fake.tar'
+    assert xla_cache.pack(str(fake), str(out), 320) == (1, 208, 2)  # neither older one fits beside 'new'
+    assert sorted(tarfile.open(out).getnames()) == ['new-atime', 'new-cache']
+    assert xla_cache.pack(str(fake), str(out), 370) == (2, 366, 1)  # 'mid' does not fit after 'new'; 'old' does
+    assert xla_cache.pack(str(fake), str(out), 10 ** 6)[0] == 3
+
+    bad = tmp_path / 'bad'
+    bad.mkdir()
+    with tarfile.open(bad / 'x.tar', 'w') as tar:
+        tar.add(fake / 'new-cache', arcname='../escape-cache')
+    with pytest.raises(SystemExit, match='not a jax cache entry'):
+        xla_cache.unpack(str(bad), str(tmp_path / 'd'))
+    assert not (tmp_path / 'escape-cache').exists()

@@ -391,6 +391,22 @@ def test_protocols_are_checked_before_anything_runs(monkeypatch, tmp_path):
     assert not (tmp_path / 'r').exists()
 
 
+def test_protocol_refuses_unknown_names_and_agents_without_an_estimate(tmp_path):
+    """bench/protocol.py: a misspelt agent or dataset, or a time budget for an agent that
+    ESTIMATE has no rate for, is a message naming it, before anything is collected (they were
+    a KeyError from the estimate)."""
+    base = ['--dataset-dir', str(tmp_path / 'ds'), '--work-dir', str(tmp_path / 'w')]
+    with pytest.raises(SystemExit, match="unknown agent 'hiqll'; available: .*pi-hiql"):
+        protocol.main(base + ['--agents', 'hiql', 'hiqll', '--seeds-per-job', 'auto', '--time-budget-s', '500'])
+    with pytest.raises(SystemExit, match="unknown env/dataset 'pointmaze-meduim-navigate'"):
+        protocol.main(base + ['--env', 'pointmaze-meduim-navigate', '--seeds-per-job', 'auto', '--time-budget-s', '500'])
+    with pytest.raises(SystemExit, match='no time estimate for qrl on pointmaze-medium-navigate'):
+        protocol.main(base + ['--agents', 'qrl', '--seeds-per-job', 'auto', '--time-budget-s', '500'])
+    with pytest.raises(SystemExit, match='no time estimate for hiql on humanoidmaze-medium-navigate'):
+        protocol.main(base + ['--env', 'humanoidmaze-medium-navigate', '--seeds-per-job', '4', '--time-budget-s', '500'])
+    assert not (tmp_path / 'ds').exists() and not (tmp_path / 'w').exists()
+
+
 def test_commit_when_git_is_missing_or_named(monkeypatch):
     import subprocess
 
