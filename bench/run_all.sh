@@ -5,7 +5,8 @@
 #   bash bench/run_all.sh ledger     # the results ledger's rows 1-3 (bench/protocol.py ROWS) in order, as many jobs (2-4 seeds
 #                                    # of one agent) as fit; one summary per job in $OUT/ledger/ as it ends. Jobs whose
 #                                    # summaries are under results/ are skipped: copy each call's summaries there, commit,
-#                                    # call again. LEDGER_ROWS, LEDGER_SEEDS_PER_JOB, LEDGER_BUDGET (s); MJX_GCRL_COMMIT=<hash>
+#                                    # call again. LEDGER_ROWS, LEDGER_SEEDS (8; 4: seeds 0-3 of each row first),
+#                                    # LEDGER_SEEDS_PER_JOB, LEDGER_BUDGET (s); MJX_GCRL_COMMIT=<hash>
 #                                    # names the commit in the summaries where the tree travels without .git
 #   bash bench/run_all.sh protocol   # protocol 100k on one comparison: PROTOCOL_ENV, PROTOCOL_AGENTS, PROTOCOL_SEEDS,
 #                                    # PROTOCOL_SEEDS_PER_JOB, PROTOCOL_DTYPE (the same jobs and files as ledger)
@@ -112,7 +113,7 @@ if [ "${1:-}" = reference ]; then
 fi
 if [ "${1:-}" = ledger ]; then
   # estimates (bench/protocol.py ESTIMATE) gate each job, so none is cut off at the call's limit
-  run 590 bench/protocol.py --rows ${LEDGER_ROWS:-1 2 3} --seeds-per-job "${LEDGER_SEEDS_PER_JOB:-auto}" \
+  run 590 bench/protocol.py --rows ${LEDGER_ROWS:-1 2 3} --seeds "${LEDGER_SEEDS:-8}" --seeds-per-job "${LEDGER_SEEDS_PER_JOB:-auto}" \
       --time-budget-s "${LEDGER_BUDGET:-540}" --done results --dataset-dir /tmp/ds --value-maps
   exit
 fi
