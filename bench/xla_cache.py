@@ -44,7 +44,7 @@ def pack(cache_dir: str, out_tar: str, max_bytes: int) -> tuple[int, int, int]:
     """Writes the newest entries whose bytes fit max_bytes together into out_tar (atomically);
     returns (entries packed, their bytes, entries left out)."""
     chosen, total, left = [], 0, 0
-    for key, files, size, _ in entries(cache_dir):
+    for _, files, size, _ in entries(cache_dir):
         if total + size > max_bytes:
             left += 1
             continue
@@ -60,10 +60,9 @@ def pack(cache_dir: str, out_tar: str, max_bytes: int) -> tuple[int, int, int]:
 
 
 def unpack(src: str, cache_dir: str) -> tuple[int, int]:
-    """Extracts every *.tar under src (a folder, or one tar) into cache_dir, keeping the
-    entries already there; returns (files added, files already present)."""
-    tars = [src] if os.path.isfile(src) else sorted(
-        os.path.join(src, f) for f in os.listdir(src) if f.endswith('.tar')) if os.path.isdir(src) else []
+    """Extracts every *.tar of the folder src into cache_dir, keeping the entries already
+    there; returns (files added, files already present)."""
+    tars = sorted(os.path.join(src, f) for f in os.listdir(src) if f.endswith('.tar'))
     os.makedirs(cache_dir, exist_ok=True)
     added = kept = 0
     for path in tars:

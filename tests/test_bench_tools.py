@@ -76,8 +76,8 @@ print('hits', len(hits))
 
 
 def test_xla_cache_carries_compiles_to_a_fresh_cache(tmp_path):
-    """bench/xla_cache.py: a program compiled into one cache, packed and unpacked into an
-    empty one, is loaded there by a fresh process (a cache hit, not a compile); pack keeps the
+    """bench/xla_cache.py: a program compiled into a cache, packed, the cache emptied and
+    unpacked again, is loaded by a fresh process (a cache hit, not a compile); pack keeps the
     newest entries within its bytes and writes no partial entry; unpack keeps entries it has
     and refuses a member that is not a cache entry."""
     import os
