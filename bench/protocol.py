@@ -66,7 +66,7 @@ ROWS = {
 # same (seeds/4)^0.3; the agents without a bfloat16 figure keep their float32 rate, which the
 # call's measured/estimated ratio then corrects.
 ESTIMATE = dict(rate={'hiql': 1300, 'pi-hiql': 900, 'gcivl': 2100, 'pi-gcivl': 1800},
-                rate_bfloat16={'pi-hiql': 1880},
+                rate_bfloat16={'hiql': 1930, 'pi-hiql': 1100},
                 eval_s={'point': 12, 'ant': 40}, compile_s=90, collect_s={'point': 45, 'ant': 70})
 
 
@@ -255,6 +255,7 @@ def main(argv=None, log=print):
     out = os.environ.get('OUT')
     t_start, collected, compiled, rows = time.perf_counter(), set(), set(), []
     ratios = []  # measured / estimated seconds of this call's finished jobs
+    suffix = '' if a.dtype == 'float32' else f'_{a.dtype}'  # files of a bfloat16 job beside float32's of its seeds
 
     def write_table():
         table(f'protocol {a.protocol}: {a.train_steps:,} updates, evaluation every {a.eval_interval:,} '
@@ -269,13 +270,14 @@ def main(argv=None, log=print):
                          '', '', '', '', '', '', f'done before (in {a.done})'])
         for job in todo:
             cfg = dataclasses.replace(base, env=job.dataset, agent=job.agent, seed=job.seed, seeds=job.seeds,
-                                      run_dir=os.path.join(a.work_dir, f'{a.protocol}_{job.name}'))
+                                      run_dir=os.path.join(a.work_dir, f'{a.protocol}_{job.name}{suffix}'))
             have_data = job.dataset in collected or os.path.isfile(
                 os.path.join(a.dataset_dir, collect.file_stem(job.dataset) + '.npz'))
             programs = (job.dataset, job.agent, job.seeds)  # what a Trainer compiles for (runner.trainer_for)
             seeds_txt = f'{job.seed}-{job.seed + job.seeds - 1}'
             est_h100 = estimate_s(job, cfg, have_data, programs in compiled, sharding.mesh_size(cfg.devices, job.seeds))
-            est = est_h100 * (max(ratios) if ratios else 1.0)
+            est = est_h100 * max([1.0] + ratios)  # slower than estimated scales up, never down: one agent's
+            # fast job says nothing of another's (bfloat16 HIQL at 0.64 of its estimate, Pi-HIQL's then cut off)
             left = None if a.time_budget_s is None else a.time_budget_s - (time.perf_counter() - t_start)
             if left is not None and est > left:
                 rows.append([job.dataset, job.agent, seeds_txt, '', '', '', '', '', '',
@@ -293,7 +295,7 @@ def main(argv=None, log=print):
             summary = ledger.load_summary(os.path.join(cfg.run_dir, ledger.SUMMARY_FILE))
             if out:
                 os.makedirs(os.path.join(out, 'ledger'), exist_ok=True)
-                path = os.path.join(out, 'ledger', f'{a.protocol}_{job.name}.json')
+                path = os.path.join(out, 'ledger', f'{a.protocol}_{job.name}{suffix}.json')
                 atomic_write(path, ledger.dumps(summary, path))
             if out and a.value_maps and job.seed == 0:
                 value_maps(job, cfg.run_dir, out, pairs, a.protocol, log, a.done)
