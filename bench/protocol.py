@@ -61,12 +61,12 @@ ROWS = {
 # and 95 s of compiles, 45 s for the 1M-transition collection with its own compile); with them,
 # the estimates of those jobs are 491 s (HIQL, 4 seeds, collection included: measured 491 s) and
 # 388 s (Pi-HIQL, 2 seeds: measured 408 s).
-# bfloat16 (--dtype bfloat16, row 7's and, once it shows the same success, later rows'): Pi-HIQL's
-# 8-seed 2,320 seed-updates/s (docs/BENCHMARKS.md, fused kernels) taken back to 4 seeds by the
-# same (seeds/4)^0.3; the agents without a bfloat16 figure keep their float32 rate, which the
-# call's measured/estimated ratio then corrects.
+# bfloat16 (--dtype bfloat16, row 7's): as row 7's jobs measured them, HIQL's 1,931 on 4 H100
+# seeds, Pi-HIQL's 1,190 on 2 H200 seeds taken to an H100 (the H200 ran float32 Pi-HIQL 1.14x
+# faster) and to 4 seeds by the same (seeds/4)^0.3; the agents without a bfloat16 figure keep
+# their float32 rate.
 ESTIMATE = dict(rate={'hiql': 1300, 'pi-hiql': 900, 'gcivl': 2100, 'pi-gcivl': 1800},
-                rate_bfloat16={'hiql': 1930, 'pi-hiql': 1100},
+                rate_bfloat16={'hiql': 1930, 'pi-hiql': 1280},
                 eval_s={'point': 12, 'ant': 40}, compile_s=90, collect_s={'point': 45, 'ant': 70})
 
 
@@ -124,6 +124,20 @@ def estimate_s(job: Job, cfg: TrainConfig, collected: bool, compiled: bool, devi
         + per_device * cfg.train_steps / rate + n_evals * ESTIMATE['eval_s'][body] * max(per_device / 4, 0.5)
 
 
+def stem(protocol_name: str, name: str, dtype: str) -> str:
+    """A job's file and folder name: protocol, then name, then the dtype where it is not float32
+    (a bfloat16 job's summary and maps beside float32's of the same seeds, never over them)."""
+    return f'{protocol_name}_{name}' + ('' if dtype == 'float32' else f'_{dtype}')
+
+
+def scaled_estimate(est_h100: float, ratios: list[float]) -> float:
+    """est_h100 times the largest measured / estimated ratio of this call's jobs, never less than
+    1: a slow machine slows every job, but one agent's fast job says nothing of another's (a
+    bfloat16 HIQL job at 0.64 of its estimate once scaled Pi-HIQL's down, and the call's limit
+    cut that job off)."""
+    return est_h100 * max([1.0] + list(ratios))
+
+
 def done_jobs(done_dir: str | None, cfg: TrainConfig) -> list[dict]:
     """Summaries under done_dir of this protocol, dtype and update count."""
     if not done_dir or not os.path.isdir(done_dir):
@@ -167,7 +181,8 @@ def _committed_file(done_dir: str | None, filename: str) -> str | None:
     return None
 
 
-def value_maps(job: Job, run_dir: str, out: str, pairs, protocol_name: str, log, done_dir: str | None = None) -> None:
+def value_maps(job: Job, run_dir: str, out: str, pairs, protocol_name: str, log, done_dir: str | None = None,
+               dtype: str = 'float32') -> None:
     """Seed 0's value maps of a finished job into out/value_maps/; the pair's figure once
     every agent of job's comparison has its file, in out/value_maps/ or committed under
     done_dir (an earlier call's). Skipped, with a line, where there is no map to draw (not a
@@ -177,7 +192,7 @@ def value_maps(job: Job, run_dir: str, out: str, pairs, protocol_name: str, log,
 
     folder = os.path.join(out, 'value_maps')
     os.makedirs(folder, exist_ok=True)
-    filename = lambda agent: f'{protocol_name}_{job.dataset}_{agent}.npz'  # noqa: E731
+    filename = lambda agent: stem(protocol_name, f'{job.dataset}_{agent}', dtype) + '.npz'  # noqa: E731
     try:
         value_grids_of_run(run_dir, os.path.join(folder, filename(job.agent)))
     except ValueError as e:
@@ -192,7 +207,7 @@ def value_maps(job: Job, run_dir: str, out: str, pairs, protocol_name: str, log,
         files = [find(agent) for agent in agents]
         if dataset == job.dataset and job.agent in agents and all(files):
             try:
-                path = plots.draw_value_maps(files, os.path.join(out, f'value_maps_{dataset}.png'))
+                path = plots.draw_value_maps(files, os.path.join(out, stem('value_maps', dataset, dtype) + '.png'))
                 log(f'{job.name}: value maps of {", ".join(agents)} drawn in {path}')
             except ImportError:
                 log(f'{job.name}: no matplotlib here: draw the maps with python -m mjx_gcrl.plots {" ".join(files)}')
@@ -255,7 +270,6 @@ def main(argv=None, log=print):
     out = os.environ.get('OUT')
     t_start, collected, compiled, rows = time.perf_counter(), set(), set(), []
     ratios = []  # measured / estimated seconds of this call's finished jobs
-    suffix = '' if a.dtype == 'float32' else f'_{a.dtype}'  # files of a bfloat16 job beside float32's of its seeds
 
     def write_table():
         table(f'protocol {a.protocol}: {a.train_steps:,} updates, evaluation every {a.eval_interval:,} '
@@ -270,14 +284,13 @@ def main(argv=None, log=print):
                          '', '', '', '', '', '', f'done before (in {a.done})'])
         for job in todo:
             cfg = dataclasses.replace(base, env=job.dataset, agent=job.agent, seed=job.seed, seeds=job.seeds,
-                                      run_dir=os.path.join(a.work_dir, f'{a.protocol}_{job.name}{suffix}'))
+                                      run_dir=os.path.join(a.work_dir, stem(a.protocol, job.name, a.dtype)))
             have_data = job.dataset in collected or os.path.isfile(
                 os.path.join(a.dataset_dir, collect.file_stem(job.dataset) + '.npz'))
             programs = (job.dataset, job.agent, job.seeds)  # what a Trainer compiles for (runner.trainer_for)
             seeds_txt = f'{job.seed}-{job.seed + job.seeds - 1}'
             est_h100 = estimate_s(job, cfg, have_data, programs in compiled, sharding.mesh_size(cfg.devices, job.seeds))
-            est = est_h100 * max([1.0] + ratios)  # slower than estimated scales up, never down: one agent's
-            # fast job says nothing of another's (bfloat16 HIQL at 0.64 of its estimate, Pi-HIQL's then cut off)
+            est = scaled_estimate(est_h100, ratios)
             left = None if a.time_budget_s is None else a.time_budget_s - (time.perf_counter() - t_start)
             if left is not None and est > left:
                 rows.append([job.dataset, job.agent, seeds_txt, '', '', '', '', '', '',
@@ -295,10 +308,10 @@ def main(argv=None, log=print):
             summary = ledger.load_summary(os.path.join(cfg.run_dir, ledger.SUMMARY_FILE))
             if out:
                 os.makedirs(os.path.join(out, 'ledger'), exist_ok=True)
-                path = os.path.join(out, 'ledger', f'{a.protocol}_{job.name}{suffix}.json')
+                path = os.path.join(out, 'ledger', stem(a.protocol, job.name, a.dtype) + '.json')
                 atomic_write(path, ledger.dumps(summary, path))
             if out and a.value_maps and job.seed == 0:
-                value_maps(job, cfg.run_dir, out, pairs, a.protocol, log, a.done)
+                value_maps(job, cfg.run_dir, out, pairs, a.protocol, log, a.done, a.dtype)
             updates, success = ledger.success_table(summary)
             final = success[-1].mean(-1)
             wall = summary['wall_clock_s']

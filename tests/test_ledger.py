@@ -219,12 +219,22 @@ def test_jobs_order_and_estimates():
     # 4 seeds over 4 devices: one seed's work each, at one seed's (slower) rate
     assert protocol.estimate_s(jobs[1], cfg, True, True, devices=4) == pytest.approx(
         1e5 / (e['rate']['pi-hiql'] * 0.25 ** 0.3) + 4 * e['eval_s']['point'] * 0.5)
-    # bfloat16: Pi-HIQL at its own rate; HIQL, without one, at float32's
+    # bfloat16: an agent at its own bfloat16 rate; GCIVL, without one, at float32's
     bf16 = dataclasses.replace(cfg, dtype='bfloat16')
     assert protocol.estimate_s(jobs[1], bf16, True, True) == pytest.approx(
         4e5 / e['rate_bfloat16']['pi-hiql'] + 4 * e['eval_s']['point'])
-    assert e['rate_bfloat16']['pi-hiql'] > 1.5 * e['rate']['pi-hiql']
-    assert protocol.estimate_s(jobs[0], bf16, True, True) == protocol.estimate_s(jobs[0], cfg, True, True)
+    assert e['rate_bfloat16']['pi-hiql'] > 1.3 * e['rate']['pi-hiql'] and 'gcivl' not in e['rate_bfloat16']
+    gcivl = protocol.Job('pointmaze-large-stitch', 'gcivl', 0, 4)
+    assert protocol.estimate_s(gcivl, bf16, True, True) == protocol.estimate_s(gcivl, cfg, True, True)
+    # a call's measured / estimated ratios scale later estimates up, never down
+    assert protocol.scaled_estimate(300.0, []) == 300.0
+    assert protocol.scaled_estimate(300.0, [0.64]) == 300.0
+    assert protocol.scaled_estimate(300.0, [0.64, 1.2, 1.1]) == pytest.approx(360.0)
+    # a bfloat16 job's files beside float32's of the same seeds; float32's names as committed
+    assert protocol.stem('100k', jobs[0].name, 'float32') == '100k_pointmaze-medium-navigate_hiql_seeds0-3'
+    assert protocol.stem('100k', jobs[0].name, 'bfloat16') == '100k_pointmaze-medium-navigate_hiql_seeds0-3_bfloat16'
+    assert os.path.isfile(os.path.join(ROOT, 'results', '100k', protocol.stem('100k', jobs[0].name, 'float32')
+                                       + '.json'))
     with pytest.raises(SystemExit, match='must divide'):
         protocol.jobs_for([('pointmaze-medium-navigate', ('hiql',))], 8, 3)
     rows = [pair for r in (1, 2, 3) for pair in protocol.ROWS[r]]
@@ -429,7 +439,10 @@ def test_committed_summaries_make_the_docs_table(monkeypatch):
     assert hundred_k, 'no protocol-100k summary under results/'
     for s in hundred_k:
         assert [e['updates'] for e in s['evaluations']] == [25_000, 50_000, 75_000, 100_000], s['dataset']
-        assert s['eval_episodes'] == 50 and s['config_changes']['agent'] == {} and s['dtype'] in ('float32', 'bfloat16')
+        assert s['eval_episodes'] == 50 and s['dtype'] in ('float32', 'bfloat16')
+        # the preset's settings: nothing changed but the dtype and, with it, how the frozen passes run
+        changed = dict(s['config_changes']['agent'])
+        assert changed.pop('dtype', 'float32') == s['dtype'] and set(changed) <= {'frozen_kernel'}, changed
         assert all(np.shape(e['success']) == (len(s['seeds']), 5) for e in s['evaluations'])
     with open(os.path.join('docs', 'results', 'results.md')) as f:
         docs = f.read()
