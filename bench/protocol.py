@@ -206,8 +206,11 @@ def value_maps(job: Job, run_dir: str, out: str, pairs, protocol_name: str, log,
     for dataset, agents in pairs:
         files = [find(agent) for agent in agents]
         if dataset == job.dataset and job.agent in agents and all(files):
+            # a dataset of several comparisons (row 3) draws one figure for each, named by its agents
+            several = sum(d == dataset for d, _ in pairs) > 1
+            name = f'{dataset}_{"-".join(agents)}' if several else dataset
             try:
-                path = plots.draw_value_maps(files, os.path.join(out, stem('value_maps', dataset, dtype) + '.png'))
+                path = plots.draw_value_maps(files, os.path.join(out, stem('value_maps', name, dtype) + '.png'))
                 log(f'{job.name}: value maps of {", ".join(agents)} drawn in {path}')
             except ImportError:
                 log(f'{job.name}: no matplotlib here: draw the maps with python -m mjx_gcrl.plots {" ".join(files)}')

@@ -203,6 +203,16 @@ def test_value_maps_pair_with_an_earlier_calls_committed_file(runs, tmp_path):
     assert lines and 'gcivl, pi-gcivl' in lines[0]
     with Image.open(tmp_path / 'later' / 'value_maps_pointmaze-tiny-navigate.png') as im:
         assert abs(im.size[0] - pair_size[0]) < 20 and abs(im.size[1] - pair_size[1]) < 20, (im.size, pair_size)
+    # a dataset of two comparisons (row 3's kind): one figure each, neither drawn over the other
+    two = [('pointmaze-tiny-navigate', ('gcivl', 'pi-gcivl')), ('pointmaze-tiny-navigate', ('pi-gcivl',))]
+    protocol.value_maps(job, run_dir, str(tmp_path / 'two'), two, 'custom', lines.append, str(tmp_path / 'results'))
+    assert sorted(f for f in os.listdir(tmp_path / 'two') if f.endswith('.png')) == [
+        'value_maps_pointmaze-tiny-navigate_gcivl-pi-gcivl.png', 'value_maps_pointmaze-tiny-navigate_pi-gcivl.png']
+    # a bfloat16 job's maps and figure named apart from float32's
+    protocol.value_maps(job, run_dir, str(tmp_path / 'bf16'), pairs, 'custom', lines.append, str(tmp_path / 'results'),
+                        dtype='bfloat16')
+    assert os.listdir(tmp_path / 'bf16' / 'value_maps') == ['custom_pointmaze-tiny-navigate_pi-gcivl_bfloat16.npz']
+    assert not any(f.endswith('.png') for f in os.listdir(tmp_path / 'bf16'))  # no bfloat16 gcivl to pair with
 
 
 def test_jobs_order_and_estimates():
