@@ -133,8 +133,8 @@ def stem(protocol_name: str, name: str, dtype: str) -> str:
 def scaled_estimate(est_h100: float, ratios: list[float]) -> float:
     """est_h100 times the largest measured / estimated ratio of this call's jobs, never less than
     1: a slow machine slows every job, but one agent's fast job says nothing of another's (a
-    bfloat16 HIQL job at 0.64 of its estimate once scaled Pi-HIQL's down, and the call's limit
-    cut that job off)."""
+    bfloat16 HIQL job takes 0.64 of an estimate at its float32 rate; that ratio would put a
+    Pi-HIQL job's estimate far below its time, and the call's limit would cut the job off)."""
     return est_h100 * max([1.0] + list(ratios))
 
 
