@@ -190,6 +190,11 @@ def _pyplot():
     return plt
 
 
+def _dtype_part(dtype: str) -> str:
+    """A curve's label names its dtype where it is not float32 (the ledger's default)."""
+    return '' if dtype == 'float32' else f'{dtype}, '
+
+
 def curves_figure(rows: list[Row]):
     """(figure, {dataset: axes}): one panel per dataset; each row's mean over seeds against
     updates, with a band of mean +- std over seeds (clipped to 0-100)."""
@@ -204,7 +209,7 @@ def curves_figure(rows: list[Row]):
             per_seed = 100 * r.success.mean(-1)  # [E, seeds]
             mean, std = per_seed.mean(1), per_seed.std(1)
             line, = ax.plot(r.updates, mean, marker='o', markersize=3,
-                            label=f'{r.agent} ({r.protocol}, {len(r.seeds)} seeds)')
+                            label=f'{r.agent} ({r.protocol}, {_dtype_part(r.dtype)}{len(r.seeds)} seeds)')
             ax.fill_between(r.updates, np.clip(mean - std, 0, 100), np.clip(mean + std, 0, 100),
                             color=line.get_color(), alpha=0.2, linewidth=0)
         ax.set_title(dataset, fontsize=10)

@@ -300,13 +300,18 @@ def test_report_arithmetic_agents_share_a_panel_and_split_seeds_merge(tmp_path):
     _write(str(d / 'pi.json'), _summary(ds, 'pi-hiql', [0, 1, 2], pi))
     _write(str(d / 'tiny.json'), _summary('pointmaze-tiny-navigate', 'hiql', [0], hiql[:1]))
     _write(str(d / 'table.json'), dict(title='a bench table, not a summary'))  # skipped in a directory
+    bf16 = _summary(ds, 'pi-hiql', [0], pi[:1] / 2)
+    bf16['dtype'] = 'bfloat16'
+    _write(str(d / 'pi_bf16.json'), bf16)  # a row of its own, never merged into float32's
     rows = report.merge(report.load([str(d)]))
     text = report.table_md(rows)
     assert text.count(f'## {ds}') == 1 and text.count('## pointmaze-tiny-navigate') == 1
     section = text.split(f'## {ds}')[1].split('## ')[0]
-    lines = {c[0]: c for c in ([x.strip() for x in ln.strip('|').split('|')] for ln in section.splitlines()
-                               if ln.startswith('| ') and not ln.startswith('| agent'))}
-    assert set(lines) == {'hiql', 'pi-hiql'}
+    lines = {(c[0], c[2]): c for c in ([x.strip() for x in ln.strip('|').split('|')] for ln in section.splitlines()
+                                       if ln.startswith('| ') and not ln.startswith('| agent'))}
+    assert set(lines) == {('hiql', 'float32'), ('pi-hiql', 'float32'), ('pi-hiql', 'bfloat16')}
+    assert lines[('pi-hiql', 'bfloat16')][3] == '1 (0)'
+    lines = {agent: lines[(agent, 'float32')] for agent in ('hiql', 'pi-hiql')}
     for agent, table, n in (('hiql', hiql, '4 (0-3)'), ('pi-hiql', pi, '3 (0-2)')):
         per_seed = table.mean(1)
         assert lines[agent][3] == n and lines[agent][4] == '2,000'
@@ -317,8 +322,11 @@ def test_report_arithmetic_agents_share_a_panel_and_split_seeds_merge(tmp_path):
     pytest.importorskip('matplotlib')
     fig, panels = report.curves_figure(rows)
     assert list(panels) == [ds, 'pointmaze-tiny-navigate']
-    got = {ln.get_label().split(' ')[0]: ln for ln in panels[ds].get_lines()}
-    assert set(got) == {'hiql', 'pi-hiql'}
+    got = {ln.get_label(): ln for ln in panels[ds].get_lines()}
+    assert set(got) == {'hiql (cpu-smoke, 4 seeds)', 'pi-hiql (cpu-smoke, 3 seeds)',
+                        'pi-hiql (cpu-smoke, bfloat16, 1 seeds)'}, 'a curve names its dtype where not float32'
+    np.testing.assert_allclose(got.pop('pi-hiql (cpu-smoke, bfloat16, 1 seeds)').get_ydata()[-1], 50 * pi[0].mean())
+    got = {label.split(' ')[0]: ln for label, ln in got.items()}
     np.testing.assert_allclose(got['hiql'].get_xdata(), [1000, 2000])
     np.testing.assert_allclose(got['hiql'].get_ydata(), [50 * hiql.mean(), 100 * hiql.mean()])
     np.testing.assert_allclose(got['pi-hiql'].get_ydata()[-1], 100 * pi.mean())
