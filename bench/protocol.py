@@ -53,19 +53,21 @@ ROWS = {
 
 # For --time-budget-s, on one NVIDIA H100, float32 (docs/BENCHMARKS.md): seed-updates/s of
 # 4-seed HIQL and Pi-HIQL (antmaze training; the nets are the same size on the point mazes),
-# GCIVL's from HIQL's by the bytes per update (bench_flops.py: 1.06 GB vs 1.72, 1.64 vs 3.42),
-# fewer seeds slower per seed (x (seeds/4)^0.3); seconds of one evaluation of 4 seeds (5 tasks
-# x 50 episodes x 1000 steps; 8.6 s for one point seed, whose steps are too small to fill the
-# GPU), of an agent's compiles (once per process: its later jobs reuse them) and of a collection.
+# GCIVL's and Pi-GCIVL's below, fewer seeds slower per seed (x (seeds/4)^0.3); seconds of one
+# evaluation of 4 seeds (5 tasks x 50 episodes x 1000 steps; 8.6 s for one point seed, whose
+# steps are too small to fill the GPU), of an agent's compiles (once per process: its later jobs reuse them) and of a collection.
 # Compiles and the point collection as the ledger's first jobs measured them (results/100k: 83 s
 # and 95 s of compiles, 45 s for the 1M-transition collection with its own compile); with them,
 # the estimates of those jobs are 491 s (HIQL, 4 seeds, collection included: measured 491 s) and
 # 388 s (Pi-HIQL, 2 seeds: measured 408 s).
+# GCIVL and Pi-GCIVL: as rows 2-3's 4-seed H100 jobs measured them (2,474-2,609 and 1,910-1,912;
+# the rates first taken from HIQL's by the bytes per update gave those jobs 360-405 s, where they
+# took 254-287).
 # bfloat16 (--dtype bfloat16, row 7's): as row 7's jobs measured them, HIQL's 1,931 on 4 H100
 # seeds, Pi-HIQL's 1,190 on 2 H200 seeds taken to an H100 (the H200 ran float32 Pi-HIQL 1.14x
 # faster) and to 4 seeds by the same (seeds/4)^0.3; the agents without a bfloat16 figure keep
 # their float32 rate.
-ESTIMATE = dict(rate={'hiql': 1300, 'pi-hiql': 900, 'gcivl': 2100, 'pi-gcivl': 1800},
+ESTIMATE = dict(rate={'hiql': 1300, 'pi-hiql': 900, 'gcivl': 2500, 'pi-gcivl': 1900},
                 rate_bfloat16={'hiql': 1930, 'pi-hiql': 1280},
                 eval_s={'point': 12, 'ant': 40}, compile_s=90, collect_s={'point': 45, 'ant': 70})
 

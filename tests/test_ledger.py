@@ -458,9 +458,14 @@ def test_committed_summaries_make_the_docs_table(monkeypatch):
     for s in hundred_k:
         assert [e['updates'] for e in s['evaluations']] == [25_000, 50_000, 75_000, 100_000], s['dataset']
         assert s['eval_episodes'] == 50 and s['dtype'] in ('float32', 'bfloat16')
-        # the preset's settings: nothing changed but the dtype and, with it, how the frozen passes run
+        # the dataset's preset (e.g. giant's discount 0.995), nothing else but the dtype and, in
+        # bfloat16, how the frozen passes run
+        want = ledger.config_changes(TrainConfig(env=s['dataset'], agent=s['agent']))
         changed = dict(s['config_changes']['agent'])
-        assert changed.pop('dtype', 'float32') == s['dtype'] and set(changed) <= {'frozen_kernel'}, changed
+        assert changed.pop('dtype', 'float32') == s['dtype'], changed
+        if s['dtype'] == 'bfloat16':
+            changed.pop('frozen_kernel', None)
+        assert changed == want['agent'] and s['config_changes']['sampler'] == want['sampler'], (s['dataset'], changed)
         assert all(np.shape(e['success']) == (len(s['seeds']), 5) for e in s['evaluations'])
     with open(os.path.join('docs', 'results', 'results.md')) as f:
         docs = f.read()
