@@ -1,6 +1,7 @@
 """Humanoid maze: MJX (float32) against MuJoCo's C engine (float64) from near-wall states,
 per MJX solver budget and contact cap, beside the C engine against itself started 1e-6 away
-(the floor any float32 run can reach on chaotic contacts), and env steps/s; or (--throughput)
+(the floor any float32 run can reach on chaotic contacts) and 1e-4 away (how far the contacts
+carry a larger nudge), and env steps/s; or (--throughput)
 the env's steps/s at scale beside the C engine's on one CPU core.
 
   python bench/bench_humanoid.py --steps 10 --envs 4                        # CPU check (~2 min)
@@ -182,8 +183,15 @@ def main():
     floor = errs(c_pert, c_traj)
     marks = sorted({1, 5, 10, a.steps} & set(range(1, a.steps + 1)))
     fmt = lambda e: f'{e.max():.1e} / {np.median(e):.1e}'  # noqa: E731
+    past = lambda e: f'{(e[:, -1] > floor[:, -1].max()).sum()} of {a.envs}'  # noqa: E731
     rows = [['C engine, started 1e-6 away', '-', '-', '-'] + [fmt(floor[:, t - 1]) for t in marks]
-            + [f'{c_touch.mean():.2f}', '-']]
+            + [f'{c_touch.mean():.2f}', '-', '-']]
+    print(rows[-1], flush=True)
+    # a nudge 100x larger: how far the contacts carry it, beside where MJX's float32 and its
+    # solver budget put it
+    wide = errs(c_reference(ref, qpos, qvel, acts, perturb=1e-4)[0], c_traj)
+    rows.append(['C engine, started 1e-4 away', '-', '-', '-'] + [fmt(wide[:, t - 1]) for t in marks]
+                + [f'{c_touch.mean():.2f}', '-', past(wide)])
     print(rows[-1], flush=True)
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     for solver in a.solvers:
@@ -192,19 +200,32 @@ def main():
             env = make_env(EnvConfig(body='humanoid', maze=a.layout, walls=a.walls, solver_iterations=it,
                                      ls_iterations=ls, max_contacts=None if max_con < 0 else max_con))
             ncon = len(mjx.make_data(env.model)._impl.contact.dist)
-            states = jax.vmap(env.state_at)(jax.random.split(jax.random.PRNGKey(0), a.envs), f32(qpos), f32(qvel),
-                                            f32(qpos[:, :2] + 100.0))
-            first, best, (traj, touch) = timed(make_run(env), states, f32(acts.transpose(1, 0, 2)))
+            run = make_run(env)
+            state_at = jax.jit(jax.vmap(env.state_at))
+            keys = jax.random.split(jax.random.PRNGKey(0), a.envs)
+
+            def run_starts(idx):
+                states = state_at(keys[idx], f32(qpos[idx]), f32(qvel[idx]), f32(qpos[idx, :2] + 100.0))
+                return run(states, f32(acts[idx].transpose(1, 0, 2)))
+
+            def run_all():
+                # batches of 8 on a CPU, whose XLA runtime was seen to hang on 64 of these starts at once
+                chunk = 8 if jax.default_backend() == 'cpu' and a.envs % 8 == 0 else a.envs
+                outs = [run_starts(np.arange(i, i + chunk)) for i in range(0, a.envs, chunk)]
+                return jax.tree.map(lambda *x: jnp.concatenate(x, axis=1), *outs)
+
+            first, best, (traj, touch) = timed(run_all)
             e = errs(np.asarray(traj).transpose(1, 0, 2), c_traj)
             same_touch = (np.asarray(touch).T == c_touch).mean()
             rows.append([f'MJX {env.mj_model.opt.iterations}/{env.mj_model.opt.ls_iterations}', ncon,
                          f'{first - best:.0f}', f'{a.envs * a.steps / best:,.0f}']
-                        + [fmt(e[:, t - 1]) for t in marks] + [f'{c_touch.mean():.2f}', f'{same_touch:.2f}'])
+                        + [fmt(e[:, t - 1]) for t in marks] + [f'{c_touch.mean():.2f}', f'{same_touch:.2f}', past(e)])
             print(rows[-1], flush=True)
     table(f'humanoid maze ({a.layout}, walls {a.walls}) on {jax.devices()[0].device_kind}: |state - C engine| '
           f'after step t, max / median over {a.envs} near-wall starts',
           ['engine (solver iterations / line search)', 'contact slots', 'compile s', 'env steps/s']
-          + [f't={t}' for t in marks] + ['C wall touch', 'same touch'], rows, 'bench_humanoid.md')
+          + [f't={t}' for t in marks] + ['C wall touch', 'same touch', f'starts past the 1e-6 spread\'s max at t={a.steps}'],
+          rows, 'bench_humanoid.md')
 
 
 if __name__ == '__main__':

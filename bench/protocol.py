@@ -55,7 +55,8 @@ ROWS = {
 # 4-seed HIQL and Pi-HIQL (antmaze training; the nets are the same size on the point mazes),
 # GCIVL's and Pi-GCIVL's below, fewer seeds slower per seed (x (seeds/4)^0.3); seconds of one
 # evaluation of 4 seeds (5 tasks x 50 episodes x 1000 steps; 8.6 s for one point seed, whose
-# steps are too small to fill the GPU), of an agent's compiles (once per process: its later jobs reuse them) and of a collection.
+# steps are too small to fill the GPU), of an agent's compiles (once per process: its later
+# jobs reuse them) and of a collection.
 # Compiles and the point collection as the ledger's first jobs measured them (results/100k: 83 s
 # and 95 s of compiles, 45 s for the 1M-transition collection with its own compile); with them,
 # the estimates of those jobs are 491 s (HIQL, 4 seeds, collection included: measured 491 s) and
