@@ -73,11 +73,17 @@ def errs(traj, ref):
     return e
 
 
+def cpu_batch(n):
+    """Worlds per call: 8 on a CPU, where XLA's runtime was seen to hang on 48 worlds of the
+    reset's while loop and on 64 near-wall starts' steps; n elsewhere."""
+    return 8 if jax.default_backend() == 'cpu' else n
+
+
 def batched_reset(env, n, seed=0):
     """n reset States (task i % num_tasks) and the seconds it took (compile included): one
     vmapped batch, or batches of 8 on a CPU (XLA's CPU runtime was seen to hang at 48)."""
     reset = jax.jit(jax.vmap(env.reset))
-    chunk = 8 if jax.default_backend() == 'cpu' else n
+    chunk = cpu_batch(n)
     m = -(-n // chunk) * chunk  # equal batches: one compile
     keys = jax.random.split(jax.random.PRNGKey(seed), m)
     tasks = jnp.arange(m) % env.num_tasks
@@ -209,9 +215,8 @@ def main():
                 return run(states, f32(acts[idx].transpose(1, 0, 2)))
 
             def run_all():
-                # batches of 8 on a CPU, whose XLA runtime was seen to hang on 64 of these starts at once
-                chunk = 8 if jax.default_backend() == 'cpu' and a.envs % 8 == 0 else a.envs
-                outs = [run_starts(np.arange(i, i + chunk)) for i in range(0, a.envs, chunk)]
+                chunk = cpu_batch(a.envs)
+                outs = [run_starts(np.arange(i, min(i + chunk, a.envs))) for i in range(0, a.envs, chunk)]
                 return jax.tree.map(lambda *x: jnp.concatenate(x, axis=1), *outs)
 
             first, best, (traj, touch) = timed(run_all)

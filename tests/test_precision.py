@@ -1,5 +1,7 @@
 """--dtype bfloat16: matmuls in bf16, parameters, losses and the networks' ends in float32."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -131,26 +133,27 @@ def test_folded_layer_norm_is_the_same_network():
     from mjx_gcrl.agents.networks import GCValue, value_and_state_gradients
     s, g = (jax.random.normal(k, (64, 2)) for k in jax.random.split(jax.random.PRNGKey(0)))
 
-    def run(dtype, fold, p=None):
-        net = GCValue((48, 48, 48), rep_dim=10, dtype=dtype, fold_norm=fold)
-        p = net.init(jax.random.PRNGKey(2), s, g)['params'] if p is None else p
-        eik = lambda q: jnp.sum((jnp.linalg.norm(value_and_state_gradients(net, q, s, g)[1], axis=-1) - 1) ** 2)
-        return p, value_and_state_gradients(net, p, s, g), jax.grad(eik)(p)
+    net = lambda fold: GCValue((48, 48, 48), rep_dim=10, dtype=jnp.float32, fold_norm=fold)  # noqa: E731
 
-    p0, _, _ = run(jnp.float32, 'none')
+    @functools.partial(jax.jit, static_argnums=0)  # op by op, the second-order gradient took most of a minute
+    def run(fold, p):
+        eik = lambda q: jnp.sum((jnp.linalg.norm(value_and_state_gradients(net(fold), q, s, g)[1], axis=-1) - 1) ** 2)
+        return value_and_state_gradients(net(fold), p, s, g), jax.grad(eik)(p)
+
+    p0 = net('none').init(jax.random.PRNGKey(2), s, g)['params']
     for fold in ('weights', 'output'):
-        p1, _, _ = run(jnp.float32, fold)
+        p1 = net(fold).init(jax.random.PRNGKey(2), s, g)['params']
         assert jax.tree.structure(p0) == jax.tree.structure(p1)
         jax.tree.map(np.testing.assert_array_equal, p0, p1)
     # away from the initial scale 1 / shift 0, so that folding them into the weights matters
     leaves, tree = jax.tree.flatten(p0)
     keys = jax.random.split(jax.random.PRNGKey(3), len(leaves))
     p = jax.tree.unflatten(tree, [x + 0.2 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)])
-    _, (v, dv), gp = run(jnp.float32, 'none', p)
+    (v, dv), gp = run('none', p)
     scale = max(float(jnp.abs(x).max()) for x in jax.tree.leaves(gp))
     assert np.abs(gp['goal_rep']['MLP_0']['LayerNorm_1']['scale']).max() > 0  # the folded scale trains
     for fold in ('weights', 'output'):
-        _, (vf, dvf), gpf = run(jnp.float32, fold, p)
+        (vf, dvf), gpf = run(fold, p)
         np.testing.assert_allclose(vf, v, rtol=1e-5, atol=1e-5, err_msg=fold)
         np.testing.assert_allclose(dvf, dv, rtol=1e-4, atol=1e-5, err_msg=fold)
         jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-4 * scale, err_msg=fold), gpf, gp)
