@@ -226,6 +226,9 @@ def main():
                          f'{first - best:.0f}', f'{a.envs * a.steps / best:,.0f}']
                         + [fmt(e[:, t - 1]) for t in marks] + [f'{c_touch.mean():.2f}', f'{same_touch:.2f}', past(e)])
             print(rows[-1], flush=True)
+            worst = np.argsort(-e[:, -1])[:5]  # is MJX off where the contacts carry a nudge far?
+            print(f'  worst starts at t={a.steps}: ' + ', '.join(
+                f'{k}: MJX {e[k, -1]:.1e}, C nudged 1e-4 {wide[k, -1]:.1e}' for k in worst), flush=True)
     table(f'humanoid maze ({a.layout}, walls {a.walls}) on {jax.devices()[0].device_kind}: |state - C engine| '
           f'after step t, max / median over {a.envs} near-wall starts',
           ['engine (solver iterations / line search)', 'contact slots', 'compile s', 'env steps/s']
