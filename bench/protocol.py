@@ -303,8 +303,13 @@ def main(argv=None, log=print):
                              f'left for a later call (estimate {est:.0f} s, {max(left, 0):.0f} s left)'])
                 log(f'{job.name}: estimate {est:.0f} s > {left:.0f} s left; left for a later call')
                 continue
-            if os.path.isdir(cfg.run_dir):
-                shutil.rmtree(cfg.run_dir)  # a run cut off by an earlier call's limit: start it again
+            ckpts = os.path.join(cfg.run_dir, 'checkpoints')
+            if os.path.isdir(ckpts) and os.listdir(ckpts):
+                # a run cut off by an earlier call's limit (a warm machine keeps /tmp): go on from its last checkpoint
+                cfg = dataclasses.replace(cfg, resume=cfg.run_dir)
+                log(f'{job.name}: resuming {cfg.run_dir} from its last checkpoint')
+            elif os.path.isdir(cfg.run_dir):
+                shutil.rmtree(cfg.run_dir)  # cut off before its first checkpoint: start it again
             log(f'{job.name}: starting' + ('' if left is None else f' (estimate {est:.0f} s, {left:.0f} s left)'))
             t_job = time.perf_counter()
             train_run(cfg, log=lambda msg, n=job.name: log(f'{n}: {msg}'), source='bench/protocol.py')

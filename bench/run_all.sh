@@ -66,7 +66,7 @@ fi
 fold() { for f in "$OUT"/*.md; do case "$f" in "$OUT/tables.md"|"$OUT/reference.md") ;;
            *) { cat "$f"; echo; rm "$f"; } >> "$OUT/tables.md";; esac; done
          find "$OUT" -maxdepth 1 -name '*.json' ! -name reference.json -delete; }
-run() { local t=$1; shift; echo "+ $*"; timeout "$t" python3 "$@" 2>&1 | grep -v -i 'warp' | tee -a "$OUT/bench.log" | tail -12; }
+run() { local t=$1; shift; echo "+ $*"; timeout "$t" python3 -u "$@" 2>&1 | grep -v -i 'warp' | tee -a "$OUT/bench.log" | tail -12; }
 if [ "${1:-}" = precision ]; then
   # bfloat16 with float32 ends against the program before them (OLD: a directory holding that
   # program's mjx_gcrl/ and bench/): 8 bf16 Pi-HIQL seeds' updates/s, old then new (NEW_CONFIGS,
