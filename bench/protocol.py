@@ -21,6 +21,11 @@ has finished, later estimates are scaled by the largest ratio of measured to est
 this call's jobs, so a faster device (an H200) fits more jobs and a slower one fewer. A job's
 seeds split over the visible GPUs (TrainConfig.devices 0), and the estimate divides them likewise.
 
+A warm device machine keeps --work-dir between calls. A job whose run directory there holds a
+run of the same settings is taken as it is if that run finished (its summary, not trained or
+evaluated again: the summary had not reached --done), or resumed from its last checkpoint if
+a call's limit cut it off; a run directory of other settings is started over.
+
 --value-maps: on a point maze, each job holding seed 0 of an agent with a state-value net
 also writes that seed's value maps (every task's goal) to $OUT/value_maps/ once it ends, and
 once every agent of the comparison has them (this call's, or an earlier call's committed
@@ -219,6 +224,17 @@ def value_maps(job: Job, run_dir: str, out: str, pairs, protocol_name: str, log,
                 log(f'{job.name}: no matplotlib here: draw the maps with python -m mjx_gcrl.plots {" ".join(files)}')
 
 
+def same_run(cfg: TrainConfig) -> bool:
+    """Whether cfg.run_dir holds a run of cfg's settings (its config.json), so that what an
+    earlier call left there (a warm machine keeps /tmp) is this job's to take or resume."""
+    try:
+        with open(os.path.join(cfg.run_dir, 'config.json')) as f:
+            theirs = config.from_json(f.read())
+    except (OSError, ValueError):
+        return False
+    return dataclasses.replace(theirs, progress=cfg.progress, run_dir=cfg.run_dir) == cfg  # a moved directory too
+
+
 def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('--env', default='pointmaze-medium-navigate', help='dataset of the comparison (without --rows)')
@@ -295,28 +311,35 @@ def main(argv=None, log=print):
                 os.path.join(a.dataset_dir, collect.file_stem(job.dataset) + '.npz'))
             programs = (job.dataset, job.agent, job.seeds)  # what a Trainer compiles for (runner.trainer_for)
             seeds_txt = f'{job.seed}-{job.seed + job.seeds - 1}'
-            est_h100 = estimate_s(job, cfg, have_data, programs in compiled, sharding.mesh_size(cfg.devices, job.seeds))
-            est = scaled_estimate(est_h100, ratios)
-            left = None if a.time_budget_s is None else a.time_budget_s - (time.perf_counter() - t_start)
-            if left is not None and est > left:
-                rows.append([job.dataset, job.agent, seeds_txt, '', '', '', '', '', '',
-                             f'left for a later call (estimate {est:.0f} s, {max(left, 0):.0f} s left)'])
-                log(f'{job.name}: estimate {est:.0f} s > {left:.0f} s left; left for a later call')
-                continue
-            ckpts = os.path.join(cfg.run_dir, 'checkpoints')
-            if os.path.isdir(ckpts) and os.listdir(ckpts):
-                # a run cut off by an earlier call's limit (a warm machine keeps /tmp): go on from its last checkpoint
-                cfg = dataclasses.replace(cfg, resume=cfg.run_dir)
-                log(f'{job.name}: resuming {cfg.run_dir} from its last checkpoint')
-            elif os.path.isdir(cfg.run_dir):
-                shutil.rmtree(cfg.run_dir)  # cut off before its first checkpoint: start it again
-            log(f'{job.name}: starting' + ('' if left is None else f' (estimate {est:.0f} s, {left:.0f} s left)'))
-            t_job = time.perf_counter()
-            train_run(cfg, log=lambda msg, n=job.name: log(f'{n}: {msg}'), source='bench/protocol.py')
-            ratios.append((time.perf_counter() - t_job) / est_h100)
+            summary_file = os.path.join(cfg.run_dir, ledger.SUMMARY_FILE)
+            same = same_run(cfg)
+            if same and os.path.isfile(summary_file):
+                # finished in an earlier call on this machine (a warm one keeps /tmp) whose summary is not in --done
+                log(f'{job.name}: finished in an earlier call; {summary_file} taken as it is')
+            else:
+                est_h100 = estimate_s(job, cfg, have_data, programs in compiled,
+                                      sharding.mesh_size(cfg.devices, job.seeds))
+                est = scaled_estimate(est_h100, ratios)
+                left = None if a.time_budget_s is None else a.time_budget_s - (time.perf_counter() - t_start)
+                if left is not None and est > left:
+                    rows.append([job.dataset, job.agent, seeds_txt, '', '', '', '', '', '',
+                                 f'left for a later call (estimate {est:.0f} s, {max(left, 0):.0f} s left)'])
+                    log(f'{job.name}: estimate {est:.0f} s > {left:.0f} s left; left for a later call')
+                    continue
+                ckpts = os.path.join(cfg.run_dir, 'checkpoints')
+                if same and os.path.isdir(ckpts) and os.listdir(ckpts):
+                    # cut off by an earlier call's limit (a warm machine keeps /tmp): on from its last checkpoint
+                    cfg = dataclasses.replace(cfg, resume=cfg.run_dir)
+                    log(f'{job.name}: resuming {cfg.run_dir} from its last checkpoint')
+                elif os.path.isdir(cfg.run_dir):
+                    shutil.rmtree(cfg.run_dir)  # cut off before its first checkpoint, or another run: start again
+                log(f'{job.name}: starting' + ('' if left is None else f' (estimate {est:.0f} s, {left:.0f} s left)'))
+                t_job = time.perf_counter()
+                train_run(cfg, log=lambda msg, n=job.name: log(f'{n}: {msg}'), source='bench/protocol.py')
+                ratios.append((time.perf_counter() - t_job) / est_h100)
             collected.add(job.dataset)
             compiled.add(programs)
-            summary = ledger.load_summary(os.path.join(cfg.run_dir, ledger.SUMMARY_FILE))
+            summary = ledger.load_summary(summary_file)
             if out:
                 os.makedirs(os.path.join(out, 'ledger'), exist_ok=True)
                 path = os.path.join(out, 'ledger', stem(a.protocol, job.name, a.dtype) + '.json')

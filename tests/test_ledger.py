@@ -8,6 +8,7 @@ import importlib.util
 import json
 import os
 import re
+import shutil
 import sys
 
 import jax
@@ -118,6 +119,37 @@ def test_protocol_runner_pairs_the_agents_and_goes_on_where_it_ended(runs, tiny_
                                          '--time-budget-s', '1', '--done', os.path.join(out, 'ledger')],
                          log=lambda *_: None)
     assert [r[2] for r in part] == ['2-3'] and part[0][-1].startswith('left for a later call')
+
+
+def test_protocol_takes_or_resumes_what_an_earlier_call_left_in_its_work_dir(runs, tmp_path, monkeypatch):
+    """A warm device machine keeps the work dir between calls: a finished run there is taken as
+    it is (neither trained nor evaluated again), one cut off after a checkpoint resumes from it,
+    and one of other settings starts over."""
+    work = str(tmp_path / 'work')
+    shutil.copytree(runs['work'], work)
+    g_dir, p_dir = (os.path.join(work, f'custom_pointmaze-tiny-navigate_{a}_seeds0-1') for a in ('gcivl', 'pi-gcivl'))
+    assert os.listdir(os.path.join(p_dir, 'checkpoints'))
+    kept = {d: open(os.path.join(d, 'summary.json')).read() for d in (g_dir, p_dir)}
+    os.remove(os.path.join(p_dir, 'summary.json'))  # pi-gcivl as if the call's limit cut it off
+    calls = []
+
+    def fake_train_run(cfg, log, source):
+        calls.append(cfg)
+        os.makedirs(cfg.run_dir, exist_ok=True)
+        with open(os.path.join(cfg.run_dir, 'summary.json'), 'w') as f:
+            f.write(kept[cfg.run_dir])
+
+    monkeypatch.setattr(protocol, 'train_run', fake_train_run)
+    args = [work if x == runs['work'] else x for x in runs['args']] + ['--agents', 'gcivl', 'pi-gcivl']
+    rows = protocol.main(args, log=lambda *_: None)
+    assert [(c.run_dir, c.resume) for c in calls] == [(p_dir, p_dir)]
+    assert [r[:5] for r in rows] == [r[:5] for r in runs['rows']] and [r[-1] for r in rows] == ['done', 'done']
+    # the same directories under other settings (more updates): both start over, from nothing
+    calls.clear()
+    i = args.index('--train-steps')
+    protocol.main(args[:i + 1] + ['60'] + args[i + 2:], log=lambda *_: None)
+    assert [(c.run_dir, c.resume, c.train_steps) for c in calls] == [(g_dir, None, 60), (p_dir, None, 60)]
+    assert not os.path.exists(os.path.join(g_dir, 'checkpoints'))
 
 
 def test_protocol_plans_only_the_seeds_not_done():
