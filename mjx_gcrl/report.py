@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import sys
 from typing import Annotated
 
@@ -151,6 +152,17 @@ def _seed_ids(seeds) -> str:
     return f'{s[0]}-{s[-1]}' if s == list(range(s[0], s[-1] + 1)) and len(s) > 1 else ','.join(map(str, s))
 
 
+def _wall(summary: dict) -> str:
+    """A summary's wall-clock, total / compile, and where a resumed run's last process began
+    (train.py --resume, or a ledger job taken up again by a later call): its seconds are
+    that process's alone."""
+    w = summary['wall_clock_s']
+    compile_s = w.get('compile')
+    text = f"{w.get('total')} / {'-' if compile_s is None else compile_s}"
+    m = re.search(r'resumed at update (\d+)', summary.get('source') or '')
+    return text + (f' (from update {int(m.group(1)):,})' if m else '')
+
+
 def table_md(rows: list[Row]) -> str:
     """results.md: one table per dataset (ours), the published figures in their own column."""
     lines = ['# Results ledger', '',
@@ -168,11 +180,12 @@ def table_md(rows: list[Row]) -> str:
                          f'{int(r.updates[-1]):,} | {_pct(r.final.mean())} +- {_pct(r.final.std())} | '
                          + ' '.join(f'{100 * x:.0f}' for x in r.success[-1].mean(0)) + f' | {pub} |')
         lines.append('')
-    lines += ['## Provenance', '', '| dataset | agent | protocol | device | wall-clock s (total / compile) | commit | '
+    lines += ['## Provenance', '', 'A resumed run\'s wall-clock is that of its last process, from the update it resumed at.',
+              '', '| dataset | agent | protocol | device | wall-clock s (total / compile) | commit | '
               'summaries |', '|---|---|---|---|---|---|---|']
     for r in rows:
         devs = sorted({f"{s['device']['kind']} x{s['device']['count']}" for s in r.summaries})
-        wall = ', '.join(f"{s['wall_clock_s'].get('total')} / {s['wall_clock_s'].get('compile')}" for s in r.summaries)
+        wall = ', '.join(_wall(s) for s in r.summaries)
         commits = sorted({(s.get('commit') or 'unknown')[:10] + ('+dirty' if s.get('dirty') else '')
                           for s in r.summaries})
         lines.append(f'| {r.dataset} | {r.agent} | {r.protocol} | {", ".join(devs)} | {wall} | {", ".join(commits)} | '

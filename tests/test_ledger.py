@@ -329,7 +329,9 @@ def test_report_arithmetic_agents_share_a_panel_and_split_seeds_merge(tmp_path):
     d = tmp_path / 'results'
     _write(str(d / 'a' / 'h01.json'), _summary(ds, 'hiql', [0, 1], hiql[:2]))
     _write(str(d / 'b' / 'h23.json'), _summary(ds, 'hiql', [2, 3], hiql[2:]))
-    _write(str(d / 'pi.json'), _summary(ds, 'pi-hiql', [0, 1, 2], pi))
+    resumed = _summary(ds, 'pi-hiql', [0, 1, 2], pi)
+    resumed['source'] = 'bench/protocol.py (resumed at update 1000)'
+    _write(str(d / 'pi.json'), resumed)
     _write(str(d / 'tiny.json'), _summary('pointmaze-tiny-navigate', 'hiql', [0], hiql[:1]))
     _write(str(d / 'table.json'), dict(title='a bench table, not a summary'))  # skipped in a directory
     bf16 = _summary(ds, 'pi-hiql', [0], pi[:1] / 2)
@@ -338,6 +340,10 @@ def test_report_arithmetic_agents_share_a_panel_and_split_seeds_merge(tmp_path):
     rows = report.merge(report.load([str(d)]))
     text = report.table_md(rows)
     assert text.count(f'## {ds}') == 1 and text.count('## pointmaze-tiny-navigate') == 1
+    # provenance: a resumed run's wall-clock says from which update it counts
+    prov = sorted((ln.split('|')[2].strip(), ln.split('|')[5].strip())
+                  for ln in text.split('## Provenance')[1].splitlines() if ln.startswith(f'| {ds} '))
+    assert prov == [('hiql', '1.0 / -, 1.0 / -'), ('pi-hiql', '1.0 / -'), ('pi-hiql', '1.0 / - (from update 1,000)')]
     section = text.split(f'## {ds}')[1].split('## ')[0]
     lines = {(c[0], c[2]): c for c in ([x.strip() for x in ln.strip('|').split('|')] for ln in section.splitlines()
                                        if ln.startswith('| ') and not ln.startswith('| agent'))}
