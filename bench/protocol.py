@@ -59,9 +59,12 @@ ROWS = {
 # For --time-budget-s, on one NVIDIA H100, float32 (docs/BENCHMARKS.md): seed-updates/s of
 # 4-seed HIQL and Pi-HIQL (antmaze training; the nets are the same size on the point mazes),
 # GCIVL's and Pi-GCIVL's below, fewer seeds slower per seed (x (seeds/4)^0.3); seconds of one
-# evaluation of 4 seeds (5 tasks x 50 episodes x 1000 steps; 8.6 s for one point seed, whose
-# steps are too small to fill the GPU), of an agent's compiles (once per process: its later
-# jobs reuse them) and of a collection.
+# evaluation of 4 seeds (5 tasks x 50 episodes of up to 1000 steps), of an agent's compiles
+# (once per process: its later jobs reuse them) and of a collection.
+# A point evaluation as one whose episodes mostly run their 1000 steps (an agent that fails:
+# 4-seed HIQL on pointmaze-giant-navigate at 0-8 % success took 63 s an evaluation on an H200;
+# Pi-HIQL's 2 seeds there at 69 %, 41 s). Succeeding episodes end early, so medium's took 23-30 s
+# on an H100; the estimate is the failing one's, so that no job is cut off at the call's limit.
 # Compiles and the point collection as the ledger's first jobs measured them (results/100k: 83 s
 # and 95 s of compiles, 45 s for the 1M-transition collection with its own compile); with them,
 # the estimates of those jobs are 491 s (HIQL, 4 seeds, collection included: measured 491 s) and
@@ -75,7 +78,7 @@ ROWS = {
 # their float32 rate.
 ESTIMATE = dict(rate={'hiql': 1300, 'pi-hiql': 900, 'gcivl': 2500, 'pi-gcivl': 1900},
                 rate_bfloat16={'hiql': 1930, 'pi-hiql': 1280},
-                eval_s={'point': 12, 'ant': 40}, compile_s=90, collect_s={'point': 45, 'ant': 70})
+                eval_s={'point': 80, 'ant': 40}, compile_s=90, collect_s={'point': 45, 'ant': 70})
 
 
 @dataclasses.dataclass(frozen=True)
