@@ -143,7 +143,8 @@ def main(argv=None):
     p.add_argument('--out', default=None, help='also write every result as JSON here')
     args = p.parse_args(argv)
 
-    from mjx_gcrl.collect import file_stem, write_dataset
+    from mjx_gcrl.collect import file_stem
+    from mjx_gcrl.collect_run import write_dataset
     from mjx_gcrl.datafiles import atomic_write
     dataset = os.path.join(args.dataset_dir, file_stem(args.env) + '.npz')
     if not os.path.isfile(dataset):
