@@ -66,9 +66,9 @@ ROWS = {
 # Pi-HIQL's 2 seeds there at 69 %, 41 s). Succeeding episodes end early, so medium's took 23-30 s
 # on an H100; the estimate is the failing one's, so that no job is cut off at the call's limit.
 # Compiles and the point collection as the ledger's first jobs measured them (results/100k: 83 s
-# and 95 s of compiles, 45 s for the 1M-transition collection with its own compile); with them,
-# the estimates of those jobs are 491 s (HIQL, 4 seeds, collection included: measured 491 s) and
-# 388 s (Pi-HIQL, 2 seeds: measured 408 s).
+# and 95 s of compiles, 45 s for the 1M-transition collection with its own compile); with them
+# and the 12 s evaluation of then, those jobs' estimates were 491 s (HIQL, 4 seeds, collection
+# included: measured 491 s) and 388 s (Pi-HIQL, 2 seeds: measured 408 s).
 # GCIVL and Pi-GCIVL: as rows 2-3's 4-seed H100 jobs measured them (2,474-2,609 and 1,910-1,912;
 # the rates first taken from HIQL's by the bytes per update gave those jobs 360-405 s, where they
 # took 254-287).
@@ -320,7 +320,13 @@ def main(argv=None, log=print):
                 # finished in an earlier call on this machine (a warm one keeps /tmp) whose summary is not in --done
                 log(f'{job.name}: finished in an earlier call; {summary_file} taken as it is')
             else:
-                est_h100 = estimate_s(job, cfg, have_data, programs in compiled,
+                # cut off by an earlier call's limit (a warm machine keeps /tmp): on from its last checkpoint,
+                # and only what is left of it is estimated
+                ckpts = os.path.join(cfg.run_dir, 'checkpoints')
+                saved = [int(d) for d in os.listdir(ckpts) if d.isdigit()] if same and os.path.isdir(ckpts) else []
+                resume_at = max(saved, default=None)
+                left_cfg = dataclasses.replace(cfg, train_steps=cfg.train_steps - (resume_at or 0))
+                est_h100 = estimate_s(job, left_cfg, have_data, programs in compiled,
                                       sharding.mesh_size(cfg.devices, job.seeds))
                 est = scaled_estimate(est_h100, ratios)
                 left = None if a.time_budget_s is None else a.time_budget_s - (time.perf_counter() - t_start)
@@ -329,19 +335,17 @@ def main(argv=None, log=print):
                                  f'left for a later call (estimate {est:.0f} s, {max(left, 0):.0f} s left)'])
                     log(f'{job.name}: estimate {est:.0f} s > {left:.0f} s left; left for a later call')
                     continue
-                ckpts = os.path.join(cfg.run_dir, 'checkpoints')
-                if same and os.path.isdir(ckpts) and os.listdir(ckpts):
-                    # cut off by an earlier call's limit (a warm machine keeps /tmp): on from its last checkpoint
+                if resume_at is not None:
                     cfg = dataclasses.replace(cfg, resume=cfg.run_dir)
-                    log(f'{job.name}: resuming {cfg.run_dir} from its last checkpoint')
+                    log(f'{job.name}: resuming {cfg.run_dir} from its checkpoint at update {resume_at:,}')
                 elif os.path.isdir(cfg.run_dir):
                     shutil.rmtree(cfg.run_dir)  # cut off before its first checkpoint, or another run: start again
                 log(f'{job.name}: starting' + ('' if left is None else f' (estimate {est:.0f} s, {left:.0f} s left)'))
                 t_job = time.perf_counter()
                 train_run(cfg, log=lambda msg, n=job.name: log(f'{n}: {msg}'), source='bench/protocol.py')
                 ratios.append((time.perf_counter() - t_job) / est_h100)
+                compiled.add(programs)
             collected.add(job.dataset)
-            compiled.add(programs)
             summary = ledger.load_summary(summary_file)
             if out:
                 os.makedirs(os.path.join(out, 'ledger'), exist_ok=True)

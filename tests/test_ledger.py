@@ -141,7 +141,11 @@ def test_protocol_takes_or_resumes_what_an_earlier_call_left_in_its_work_dir(run
 
     monkeypatch.setattr(protocol, 'train_run', fake_train_run)
     args = [work if x == runs['work'] else x for x in runs['args']] + ['--agents', 'gcivl', 'pi-gcivl']
-    rows = protocol.main(args, log=lambda *_: None)
+    # a budget that a fresh job's estimate (its compiles and 2 evaluations) is over, but not a resumed
+    # one's: the run has its checkpoint at its last update, so only the compiles are left
+    assert protocol.estimate_s(protocol.Job('pointmaze-tiny-navigate', 'pi-gcivl', 0, 2),
+                               TrainConfig(train_steps=40, eval_interval=20), True, False) > 120
+    rows = protocol.main(args + ['--time-budget-s', '120'], log=lambda *_: None)
     assert [(c.run_dir, c.resume) for c in calls] == [(p_dir, p_dir)]
     assert [r[:5] for r in rows] == [r[:5] for r in runs['rows']] and [r[-1] for r in rows] == ['done', 'done']
     # the same directories under other settings (more updates): both start over, from nothing
