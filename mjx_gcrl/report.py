@@ -180,8 +180,9 @@ def table_md(rows: list[Row]) -> str:
                          f'{int(r.updates[-1]):,} | {_pct(r.final.mean())} +- {_pct(r.final.std())} | '
                          + ' '.join(f'{100 * x:.0f}' for x in r.success[-1].mean(0)) + f' | {pub} |')
         lines.append('')
-    lines += ['## Provenance', '', 'A resumed run\'s wall-clock is that of its last process, from the update it resumed at.',
-              '', '| dataset | agent | protocol | device | wall-clock s (total / compile) | commit | '
+    lines += ['## Provenance', '',
+              "A resumed run's wall-clock is that of its last process, from the update it resumed at.", '',
+              '| dataset | agent | protocol | device | wall-clock s (total / compile) | commit | '
               'summaries |', '|---|---|---|---|---|---|---|']
     for r in rows:
         devs = sorted({f"{s['device']['kind']} x{s['device']['count']}" for s in r.summaries})
