@@ -17,7 +17,8 @@ and spread.
 
 The references are public repositories, fetched and run outside this project; their
 dependencies (distrax, ml_collections, tfp-nightly with jax >= 0.10, ogbench) go in the
-environment of --reference-python (default: this interpreter).
+environment of --reference-python (default: this interpreter); of this project the driver
+imports `bench/common.py` alone, so that environment does not need mujoco-mjx.
 
   python bench/bench_reference.py --env pointmaze-medium-navigate --agents hiql pi-hiql gcivl \
       --seeds 4 --steps 10000 --hidden 256 256 --batch 256 --episodes 10 \

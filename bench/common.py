@@ -6,8 +6,6 @@ import time
 
 import jax
 
-from mjx_gcrl.runner import atomic_write
-
 
 def timed(fn, *args, repeats=1):
     """(first_call_seconds incl. compile, best steady-state seconds, result)."""
@@ -33,6 +31,7 @@ def table(title, header, rows, out_name=None):
     if out and out_name:
         os.makedirs(out, exist_ok=True)
         # atomic: a run killed at its time limit leaves the previous table whole, never half of one
+        from mjx_gcrl.runner import atomic_write  # here: reference_driver.py imports bench.common alone
         atomic_write(os.path.join(out, out_name), text + '\n')
         atomic_write(os.path.join(out, out_name.replace('.md', '.json')),
                      json.dumps(dict(title=title, header=header, rows=rows, device=str(jax.devices()[0])), indent=1))
