@@ -65,6 +65,8 @@ ROWS = {
 # 4-seed HIQL on pointmaze-giant-navigate at 0-8 % success took 63 s an evaluation on an H200;
 # Pi-HIQL's 2 seeds there at 69 %, 41 s). Succeeding episodes end early, so medium's took 23-30 s
 # on an H100; the estimate is the failing one's, so that no job is cut off at the call's limit.
+# An ant evaluation likewise: 4 seeds' 1000 episodes at their full 1000 steps are 1M ant steps,
+# 34 s at the 29,436 env steps/s of 1024 ant worlds on an H100 (docs/BENCHMARKS.md), then the policy.
 # Compiles and the point collection as the ledger's first jobs measured them (results/100k: 83 s
 # and 95 s of compiles, 45 s for the 1M-transition collection with its own compile); with them
 # and the 12 s evaluation of then, those jobs' estimates were 491 s (HIQL, 4 seeds, collection
@@ -78,7 +80,7 @@ ROWS = {
 # their float32 rate.
 ESTIMATE = dict(rate={'hiql': 1300, 'pi-hiql': 900, 'gcivl': 2500, 'pi-gcivl': 1900},
                 rate_bfloat16={'hiql': 1930, 'pi-hiql': 1280},
-                eval_s={'point': 80, 'ant': 40}, compile_s=90, collect_s={'point': 45, 'ant': 70})
+                eval_s={'point': 80, 'ant': 50}, compile_s=90, collect_s={'point': 45, 'ant': 70})
 
 
 @dataclasses.dataclass(frozen=True)
