@@ -67,6 +67,9 @@ ROWS = {
 # on an H100; the estimate is the failing one's, so that no job is cut off at the call's limit.
 # An ant evaluation likewise: 4 seeds' 1000 episodes at their full 1000 steps are 1M ant steps,
 # 34 s at the 29,436 env steps/s of 1024 ant worlds on an H100 (docs/BENCHMARKS.md), then the policy.
+# Row 4's 2-seed jobs on an H100 took 22-28 s an evaluation (the estimate's 25 s for 2 seeds).
+# The ant collection as row 4's took it: 107 s for antmaze-giant-navigate's 1.1M transitions (41 s of
+# compiles), on a fresh machine.
 # Compiles and the point collection as the ledger's first jobs measured them (results/100k: 83 s
 # and 95 s of compiles, 45 s for the 1M-transition collection with its own compile); with them
 # and the 12 s evaluation of then, those jobs' estimates were 491 s (HIQL, 4 seeds, collection
@@ -80,7 +83,7 @@ ROWS = {
 # their float32 rate.
 ESTIMATE = dict(rate={'hiql': 1300, 'pi-hiql': 900, 'gcivl': 2500, 'pi-gcivl': 1900},
                 rate_bfloat16={'hiql': 1930, 'pi-hiql': 1280},
-                eval_s={'point': 80, 'ant': 50}, compile_s=90, collect_s={'point': 45, 'ant': 70})
+                eval_s={'point': 80, 'ant': 50}, compile_s=90, collect_s={'point': 45, 'ant': 110})
 
 
 @dataclasses.dataclass(frozen=True)

@@ -181,16 +181,15 @@ def table_md(rows: list[Row]) -> str:
                          + ' '.join(f'{100 * x:.0f}' for x in r.success[-1].mean(0)) + f' | {pub} |')
         lines.append('')
     lines += ['## Provenance', '',
-              "A resumed run's wall-clock is that of its last process, from the update it resumed at.", '',
-              '| dataset | agent | protocol | device | wall-clock s (total / compile) | commit | '
-              'summaries |', '|---|---|---|---|---|---|---|']
+              "One line per summary. A resumed run's wall-clock is that of its last process, from the update it "
+              'resumed at.', '',
+              '| dataset | agent | protocol | dtype | seeds | device | wall-clock s (total / compile) | commit | summary |',
+              '|---|---|---|---|---|---|---|---|---|']
     for r in rows:
-        devs = sorted({f"{s['device']['kind']} x{s['device']['count']}" for s in r.summaries})
-        wall = ', '.join(_wall(s) for s in r.summaries)
-        commits = sorted({(s.get('commit') or 'unknown')[:10] + ('+dirty' if s.get('dirty') else '')
-                          for s in r.summaries})
-        lines.append(f'| {r.dataset} | {r.agent} | {r.protocol} | {", ".join(devs)} | {wall} | {", ".join(commits)} | '
-                     + ', '.join(f'`{src}`' for src in r.sources) + ' |')
+        for s, src in zip(r.summaries, r.sources):
+            commit = (s.get('commit') or 'unknown')[:10] + ('+dirty' if s.get('dirty') else '')
+            lines.append(f"| {r.dataset} | {r.agent} | {r.protocol} | {r.dtype} | {_seed_ids(s['seeds'])} | "
+                         f"{s['device']['kind']} x{s['device']['count']} | {_wall(s)} | {commit} | `{src}` |")
     return '\n'.join(lines) + '\n'
 
 
@@ -218,14 +217,18 @@ def curves_figure(rows: list[Row]):
     nrows = -(-len(datasets) // cols)
     fig, axes = plt.subplots(nrows, cols, figsize=(4.2 * cols, 3.2 * nrows), squeeze=False)
     panels = dict(zip(datasets, axes.flat))
+    # one colour per agent in every panel; a dtype other than float32 dashed
+    palette = plt.rcParams['axes.prop_cycle'].by_key()['color']
+    colour = {agent: palette[i % len(palette)] for i, agent in enumerate(sorted({r.agent for r in rows}))}
     for dataset, ax in panels.items():
         for r in (r for r in rows if r.dataset == dataset):
             per_seed = 100 * r.success.mean(-1)  # [E, seeds]
             mean, std = per_seed.mean(1), per_seed.std(1)
-            line, = ax.plot(r.updates, mean, marker='o', markersize=3,
-                            label=f'{r.agent} ({r.protocol}, {_dtype_part(r.dtype)}{len(r.seeds)} seeds)')
+            ax.plot(r.updates, mean, marker='o', markersize=3, color=colour[r.agent],
+                    linestyle='-' if r.dtype == 'float32' else '--',
+                    label=f'{r.agent} ({r.protocol}, {_dtype_part(r.dtype)}{len(r.seeds)} seeds)')
             ax.fill_between(r.updates, np.clip(mean - std, 0, 100), np.clip(mean + std, 0, 100),
-                            color=line.get_color(), alpha=0.2, linewidth=0)
+                            color=colour[r.agent], alpha=0.2 if r.dtype == 'float32' else 0.1, linewidth=0)
         ax.set_title(dataset, fontsize=10)
         ax.set_xlabel('updates')
         ax.set_ylabel('success % (ours)')

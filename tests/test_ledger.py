@@ -332,11 +332,13 @@ def test_report_arithmetic_agents_share_a_panel_and_split_seeds_merge(tmp_path):
     ds = 'pointmaze-medium-navigate'
     d = tmp_path / 'results'
     _write(str(d / 'a' / 'h01.json'), _summary(ds, 'hiql', [0, 1], hiql[:2]))
-    _write(str(d / 'b' / 'h23.json'), _summary(ds, 'hiql', [2, 3], hiql[2:]))
+    h23 = _summary(ds, 'hiql', [2, 3], hiql[2:])
+    h23['device'] = dict(kind='gpu-b', platform='gpu', count=1)
+    _write(str(d / 'b' / 'h23.json'), h23)
     resumed = _summary(ds, 'pi-hiql', [0, 1, 2], pi)
     resumed['source'] = 'bench/protocol.py (resumed at update 1000)'
     _write(str(d / 'pi.json'), resumed)
-    _write(str(d / 'tiny.json'), _summary('pointmaze-tiny-navigate', 'hiql', [0], hiql[:1]))
+    _write(str(d / 'tiny.json'), _summary('pointmaze-tiny-navigate', 'pi-hiql', [0], hiql[:1]))
     _write(str(d / 'table.json'), dict(title='a bench table, not a summary'))  # skipped in a directory
     bf16 = _summary(ds, 'pi-hiql', [0], pi[:1] / 2)
     bf16['dtype'] = 'bfloat16'
@@ -344,10 +346,14 @@ def test_report_arithmetic_agents_share_a_panel_and_split_seeds_merge(tmp_path):
     rows = report.merge(report.load([str(d)]))
     text = report.table_md(rows)
     assert text.count(f'## {ds}') == 1 and text.count('## pointmaze-tiny-navigate') == 1
-    # provenance: a resumed run's wall-clock says from which update it counts
-    prov = sorted((ln.split('|')[2].strip(), ln.split('|')[5].strip())
+    # provenance: one line per summary, its seeds, device and wall-clock side by side; a resumed
+    # run's wall-clock says from which update it counts
+    prov = sorted(tuple(c.strip() for c in ln.split('|')[2:9])
                   for ln in text.split('## Provenance')[1].splitlines() if ln.startswith(f'| {ds} '))
-    assert prov == [('hiql', '1.0 / -, 1.0 / -'), ('pi-hiql', '1.0 / -'), ('pi-hiql', '1.0 / - (from update 1,000)')]
+    assert prov == [('hiql', 'cpu-smoke', 'float32', '0-1', 'cpu x1', '1.0 / -', 'unknown'),
+                    ('hiql', 'cpu-smoke', 'float32', '2-3', 'gpu-b x1', '1.0 / -', 'unknown'),
+                    ('pi-hiql', 'cpu-smoke', 'bfloat16', '0', 'cpu x1', '1.0 / -', 'unknown'),
+                    ('pi-hiql', 'cpu-smoke', 'float32', '0-2', 'cpu x1', '1.0 / - (from update 1,000)', 'unknown')]
     section = text.split(f'## {ds}')[1].split('## ')[0]
     lines = {(c[0], c[2]): c for c in ([x.strip() for x in ln.strip('|').split('|')] for ln in section.splitlines()
                                        if ln.startswith('| ') and not ln.startswith('| agent'))}
@@ -372,7 +378,12 @@ def test_report_arithmetic_agents_share_a_panel_and_split_seeds_merge(tmp_path):
     np.testing.assert_allclose(got['hiql'].get_xdata(), [1000, 2000])
     np.testing.assert_allclose(got['hiql'].get_ydata(), [50 * hiql.mean(), 100 * hiql.mean()])
     np.testing.assert_allclose(got['pi-hiql'].get_ydata()[-1], 100 * pi.mean())
-    assert len(panels['pointmaze-tiny-navigate'].get_lines()) == 1
+    # an agent keeps its colour in every panel (pi-hiql is alone in the tiny maze's), and a
+    # bfloat16 curve is its agent's colour, dashed
+    tiny, = panels['pointmaze-tiny-navigate'].get_lines()
+    bf16 = next(ln for ln in panels[ds].get_lines() if 'bfloat16' in ln.get_label())
+    assert tiny.get_color() == got['pi-hiql'].get_color() == bf16.get_color() != got['hiql'].get_color()
+    assert got['pi-hiql'].get_linestyle() == '-' and bf16.get_linestyle() == '--'
     import matplotlib.pyplot as plt
     plt.close(fig)
     # the same seed in two files is refused, naming both
