@@ -124,12 +124,15 @@ class DirectionTask:
         self.cfg, self.mj_model, self.model = cfg, mj_model, model
         self.dt = float(mj_model.opt.timestep) * self.frame_skip
         self._data0 = make_mjx_data(model)
+        self._frame_steps_jit = jax.jit(self._frame_steps)  # traced once per env (see MazeEnv._substeps)
+
+    def _frame_steps(self, data):
+        with jax.default_matmul_precision('highest'):  # no TF32 on GPUs (see MazeEnv._frame_steps)
+            return jax.lax.fori_loop(0, self.frame_skip, lambda _, d: physics.step(self.model, d), data)
 
     def substeps(self, data, action):
         """ctrl = action, then frame_skip physics steps (mjx_gcrl.env.physics)."""
-        data = data.replace(ctrl=jnp.clip(action, -1.0, 1.0))
-        with jax.default_matmul_precision('highest'):  # no TF32 on GPUs (see MazeEnv._substeps)
-            return jax.lax.fori_loop(0, self.frame_skip, lambda _, d: physics.step(self.model, d), data)
+        return self._frame_steps_jit(data.replace(ctrl=jnp.clip(action, -1.0, 1.0)))
 
     def physics(self, data, action):
         return self.substeps(data, action)
