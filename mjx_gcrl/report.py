@@ -183,7 +183,8 @@ def table_md(rows: list[Row]) -> str:
     lines += ['## Provenance', '',
               "One line per summary. A resumed run's wall-clock is that of its last process, from the update it "
               'resumed at.', '',
-              '| dataset | agent | protocol | dtype | seeds | device | wall-clock s (total / compile) | commit | summary |',
+              '| dataset | agent | protocol | dtype | seeds | device | wall-clock s (total / compile) | commit '
+              '| summary |',
               '|---|---|---|---|---|---|---|---|---|']
     for r in rows:
         for s, src in zip(r.summaries, r.sources):

@@ -209,7 +209,8 @@ class MazeEnv:
             self._wall_table = jnp.asarray(mocap_wall_table(m, cfg.walls), jnp.float32)
         # the physics steps as one jitted function: every reset, step and rollout of a program
         # (a collection, an evaluation) calls this one trace rather than tracing its own (the
-        # CPU tests' one-program run, collection to evaluation, traces in 28 s where it took 41)
+        # CPU tests' one-program run, collection to evaluation, traces in 26.5 s where it took
+        # 40.3: bench/bench_trace.py)
         self._substeps = jax.jit(self._frame_steps)
 
     @staticmethod
