@@ -9,7 +9,8 @@ whichever ran second), with its run time and its result, which must be the same 
 Programs:
   one-program  collection, 3000 Pi-HIQL updates of 2 seeds and evaluation as one program
                (tests/test_train.py's tiny-maze run; --env pointmaze-tiny-navigate)
-  evaluate     the batched evaluation (every task x --episodes) of a zero policy on --env
+  evaluate     the batched evaluation (every task x --episodes) of the BFS oracle steering the
+               body's expert on --env; its steps to the goal are the result compared
 """
 
 import argparse
@@ -19,7 +20,6 @@ import sys
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 MODES = ('traced once', 'per call site')
@@ -48,9 +48,11 @@ def measure(program: str, env_name: str, episodes: int, mode: str, repeats: int 
         from mjx_gcrl.env import make_env
         env = make_env(env_name)
         run = evaluate.make_evaluate(env, episodes)
-        fn = lambda key: run(lambda o, g, k: jnp.zeros(env.act_dim), key)  # noqa: E731
+        policy = evaluate.oracle_policy(env)  # it reaches goals, so the steps taken depend on the physics
+        fn = lambda key: run(policy, key)  # noqa: E731
         args = (jax.random.PRNGKey(0),)
-        result = lambda out: np.asarray(out['steps']).round(2).tolist()  # noqa: E731
+        result = lambda out: (np.asarray(out['per_task']).round(4).tolist(),  # noqa: E731
+                              np.asarray(out['steps']).round(2).tolist())
     t = time.perf_counter()
     lowered = jax.jit(fn).lower(*args)
     lower_s = time.perf_counter() - t
