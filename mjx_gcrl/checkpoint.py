@@ -21,6 +21,7 @@ class Checkpoints:
         self.manager = ocp.CheckpointManager(
             self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True),
             item_handlers=ocp.StandardCheckpointHandler())
+        self._closed = False
 
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
@@ -46,5 +47,12 @@ class Checkpoints:
                                  f'(leaf shape {np.shape(b)} vs {np.shape(a)})')
         return restored, step
 
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
     def close(self):
-        self.manager.close()
+        """Stop the manager's background threads; a second call does nothing."""
+        if not self._closed:
+            self.manager.close()
+            self._closed = True

@@ -204,6 +204,7 @@ def train_run(cfg: TrainConfig, log=print, source: str = 'train.py') -> dict:
             log(f'resumed {run_dir} at step {step}')
     except BaseException:
         rot and rot.close()
+        ckpt.close()
         raise
 
     def save(step, states, pos):
@@ -267,11 +268,11 @@ def train_run(cfg: TrainConfig, log=print, source: str = 'train.py') -> dict:
         tb and tb.close()
         _checkpoint_on_interrupt(ckpt, save, done, run_dir, log)
         raise
-    finally:
+    finally:  # on every way out: a non-finite loss, an interrupt (its checkpoint is written above), an error
         rot and rot.close()
+        ckpt.close()
     bar and bar.close()
     tb and tb.close()
-    ckpt.close()
     if summary is None:  # resumed a finished run: evaluate the final state again
         summary = summarize(cfg, sharding.to_host(tr.evaluate(states, eval_keys(keys, step))), step, tr.env.num_tasks)
     summary['wall_clock_s'] = round(time.perf_counter() - t0, 1)
