@@ -188,15 +188,15 @@ def train_run(cfg: TrainConfig, log=print, source: str = 'train.py') -> dict:
     log(f'{cfg.seeds} seed(s) on {tr.mesh.size} of {jax.device_count()} device(s) ({jax.devices()[0].device_kind}, '
         f'{jax.process_count()} process(es))')
     ckpt = Checkpoints(os.path.join(run_dir, 'checkpoints'))
-    latest = ckpt.latest_step() if resuming else None
     step, pos, rot = 0, None, None
-    if plan is None:
-        keys, ds = tr.place(seed_keys(cfg), ds)
-    else:  # the first group (the checkpoint's) is read and copied while the agents are built
-        pos = plan.position(0) if latest is None else plan.resume(ckpt.metadata(latest), latest)
-        keys = sharding.put_spread(seed_keys(cfg), tr.mesh)
-        rot = rotation.ShardRotation(plan, tr, cfg.train_steps, latest or 0, pos, log)
     try:
+        latest = ckpt.latest_step() if resuming else None
+        if plan is None:
+            keys, ds = tr.place(seed_keys(cfg), ds)
+        else:  # the first group (the checkpoint's) is read and copied while the agents are built
+            pos = plan.position(0) if latest is None else plan.resume(ckpt.metadata(latest), latest)
+            keys = sharding.put_spread(seed_keys(cfg), tr.mesh)
+            rot = rotation.ShardRotation(plan, tr, cfg.train_steps, latest or 0, pos, log)
         geometry = tr.geometry(ds) if rot is None else rot.geometry(template=latest is not None)
         states = tr.init(keys, geometry)
         if latest is not None:
