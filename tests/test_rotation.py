@@ -7,6 +7,7 @@ The shards are the tiny maze's 40 episodes cut into files by hand (datafiles' in
 format), 15 + 15 + 10 episodes: the last group is padded to the others' size."""
 
 import dataclasses
+import json
 import os
 import shutil
 import signal
@@ -153,6 +154,27 @@ def test_resume_mid_group_equals_the_uninterrupted_run(full_run, sharded, tmp_pa
         assert _read(cut, f) == _read(full_run['dir'], f)
     for a, b in zip(_params(cut, 80), _params(full_run['dir'], 80)):
         np.testing.assert_array_equal(a, b)
+
+
+def test_a_refused_resume_closes_its_checkpoint_manager(full_run, sharded, tmp_path, monkeypatch):
+    """A resume refused after the run's checkpoint manager is open (its checkpoint's rotation
+    position is another dataset's: the run's config now names the one-shard copy) closes
+    that manager on the way out, so its threads do not outlive the refusal."""
+    moved = tmp_path / 'moved'
+    shutil.copytree(full_run['dir'], moved)
+    saved = json.loads((moved / 'config.json').read_text())
+    saved['train']['dataset_dir'] = sharded['one']['dir']
+    (moved / 'config.json').write_text(json.dumps(saved))
+    made = []
+
+    class Recorded(runner.Checkpoints):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            made.append(self)
+    monkeypatch.setattr(runner, 'Checkpoints', Recorded)
+    with pytest.raises(ValueError, match=r'another rotation \(.*groups: 3 there, 1 here'):
+        runner.train_run(TrainConfig(resume=str(moved), progress=False), **QUIET)
+    assert len(made) == 1 and made[0].closed
 
 
 def test_one_shard_rotation_equals_the_plain_run(sharded, tmp_path):
