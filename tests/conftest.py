@@ -74,6 +74,21 @@ def cheap_eval():
         yield
 
 
+@pytest.fixture
+def opened_checkpoints(monkeypatch):
+    """Every checkpoint manager runner.train_run opens during the test, in order (so a test can
+    check that each was closed on the way out)."""
+    from mjx_gcrl import runner
+    made = []
+
+    class Recorded(runner.Checkpoints):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            made.append(self)
+    monkeypatch.setattr(runner, 'Checkpoints', Recorded)
+    return made
+
+
 # The longest tests (minutes each on a 2-core CI box) start first, so that with
 # `-n 2 --maxschedchunk 1` the workers take the rest as they free up (longest first).
 _LONGEST_FIRST = ('test_tiny_maze_learns_in_one_program', 'test_tiny_maze_trains_resumes_and_learns',

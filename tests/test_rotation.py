@@ -156,7 +156,7 @@ def test_resume_mid_group_equals_the_uninterrupted_run(full_run, sharded, tmp_pa
         np.testing.assert_array_equal(a, b)
 
 
-def test_a_refused_resume_closes_its_checkpoint_manager(full_run, sharded, tmp_path, monkeypatch):
+def test_a_refused_resume_closes_its_checkpoint_manager(full_run, sharded, tmp_path, opened_checkpoints):
     """A resume refused after the run's checkpoint manager is open (its checkpoint's rotation
     position is another dataset's: the run's config now names the one-shard copy) closes
     that manager on the way out, so its threads do not outlive the refusal."""
@@ -165,16 +165,9 @@ def test_a_refused_resume_closes_its_checkpoint_manager(full_run, sharded, tmp_p
     saved = json.loads((moved / 'config.json').read_text())
     saved['train']['dataset_dir'] = sharded['one']['dir']
     (moved / 'config.json').write_text(json.dumps(saved))
-    made = []
-
-    class Recorded(runner.Checkpoints):
-        def __init__(self, *a, **k):
-            super().__init__(*a, **k)
-            made.append(self)
-    monkeypatch.setattr(runner, 'Checkpoints', Recorded)
     with pytest.raises(ValueError, match=r'another rotation \(.*groups: 3 there, 1 here'):
         runner.train_run(TrainConfig(resume=str(moved), progress=False), **QUIET)
-    assert len(made) == 1 and made[0].closed
+    assert len(opened_checkpoints) == 1 and opened_checkpoints[0].closed
 
 
 def test_one_shard_rotation_equals_the_plain_run(sharded, tmp_path):

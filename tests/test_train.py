@@ -244,7 +244,8 @@ def test_goal_probabilities_must_sum_to_one():
         config.check(TrainConfig(actor_goal_probs=(0.5, 0.5)))
 
 
-def test_nan_during_training_stops_with_a_clear_error(small_cfg, tiny_dataset_dir, tmp_path, monkeypatch):
+def test_nan_during_training_stops_with_a_clear_error(small_cfg, tiny_dataset_dir, tmp_path, monkeypatch,
+                                                      opened_checkpoints):
     import mjx_gcrl.trainer as T
     real = T.data.sample
     def poisoned(key, dataset, batch_size, cfg):
@@ -252,18 +253,12 @@ def test_nan_during_training_stops_with_a_clear_error(small_cfg, tiny_dataset_di
         b['rewards'] = b['rewards'] * np.nan
         return b
     monkeypatch.setattr(T.data, 'sample', poisoned)
-    made = []  # the run's checkpoint manager is closed on the way out (its threads do not outlive the run)
-
-    class Recorded(runner.Checkpoints):
-        def __init__(self, *args, **kwargs):
-            super().__init__(*args, **kwargs)
-            made.append(self)
-    monkeypatch.setattr(runner, 'Checkpoints', Recorded)
     # seeds=1: a config no earlier test compiled, so the poisoned sampler is traced
     with pytest.raises(runner.TrainingError, match='non-finite'):
         runner.train_run(dataclasses.replace(small_cfg, seeds=1, run_dir=str(tmp_path / 'nan')), log=lambda *_: None)
     assert not os.path.exists(tmp_path / 'nan' / 'results.json')
-    assert len(made) == 1 and made[0].closed
+    # the run's checkpoint manager is closed on the way out (its threads do not outlive the run)
+    assert len(opened_checkpoints) == 1 and opened_checkpoints[0].closed
 
 
 class _OracleAgent(flax.struct.PyTreeNode):
