@@ -21,10 +21,12 @@ has finished, later estimates are scaled by the largest ratio of measured to est
 this call's jobs, so a faster device (an H200) fits more jobs and a slower one fewer. A job's
 seeds split over the visible GPUs (TrainConfig.devices 0), and the estimate divides them likewise.
 
-A warm device machine keeps --work-dir between calls. A job whose run directory there holds a
-run of the same settings is taken as it is if that run finished (its summary, not trained or
-evaluated again: the summary had not reached --done), or resumed from its last checkpoint if
-a call's limit cut it off; a run directory of other settings is started over.
+A warm device machine keeps --work-dir between calls. A run there that finished, with this
+call's settings, counts as done like a summary under --done (its summary had not reached
+--done): its seeds are not trained again, whatever this call's split of them (a job of seeds
+0-1 there, a plan of 1-seed jobs here), and its summary goes to $OUT/ledger/ again. A job whose
+run directory holds a run of its settings cut off by a call's limit resumes from its last
+checkpoint; a run directory of other settings is started over.
 
 --value-maps: on a point maze, each job holding seed 0 of an agent with a state-value net
 also writes that seed's value maps (every task's goal) to $OUT/value_maps/ once it ends, and
@@ -168,6 +170,33 @@ def done_jobs(done_dir: str | None, cfg: TrainConfig) -> list[dict]:
             and s['updates'] == cfg.train_steps]
 
 
+def finished_here(work_dir: str, base: TrainConfig, pairs, seeds: int, done: list[dict]) -> list[tuple[Job, str]]:
+    """(job, run directory) of each run under work_dir (an earlier call's, on a warm machine)
+    that finished with the settings this call gives that job: an agent of pairs on its dataset,
+    seeds within this call's and none of them done already (the report refuses a seed twice)."""
+    found = []
+    for name in sorted(os.listdir(work_dir)) if os.path.isdir(work_dir) else ():
+        run_dir = os.path.join(work_dir, name)
+        try:
+            s = ledger.load_summary(os.path.join(run_dir, ledger.SUMMARY_FILE))
+        except (OSError, ledger.LedgerError):
+            continue  # not finished, or not a run
+        ids = sorted(s['seeds'])
+        if not ids or ids != list(range(ids[0], ids[0] + len(ids))) or ids[-1] >= seeds:
+            continue
+        job = Job(s['dataset'], s['agent'], ids[0], len(ids))
+        if not any(job.dataset == d and job.agent in agents for d, agents in pairs) \
+                or remaining(job, done) != [job] or any(job.dataset == j.dataset and job.agent == j.agent
+                                                        and set(ids) & set(range(j.seed, j.seed + j.seeds))
+                                                        for j, _ in found):
+            continue
+        cfg = dataclasses.replace(base, env=job.dataset, agent=job.agent, seed=job.seed, seeds=job.seeds,
+                                  run_dir=run_dir)
+        if same_run(cfg):
+            found.append((job, run_dir))
+    return found
+
+
 def remaining(job: Job, done: list[dict]) -> list[Job]:
     """The seeds of job that no summary in done has (for its dataset and agent, over all of
     them), as jobs of consecutive seeds; [] when every seed is done. A call short of time that
@@ -307,11 +336,42 @@ def main(argv=None, log=print):
               ['dataset', 'agent', 'seeds', 'updates', 'success % (mean +- std over seeds)', 'per task %',
                'curve % (every evaluation)', 'wall s (compile)', 'seed-upd/s', 'status'], rows, 'protocol.md')
 
+    def finished(job: Job, run_dir: str, status: str):
+        """job's summary to $OUT/ledger/ (and seed 0's value maps), and its row."""
+        summary = ledger.load_summary(os.path.join(run_dir, ledger.SUMMARY_FILE))
+        if out:
+            os.makedirs(os.path.join(out, 'ledger'), exist_ok=True)
+            path = os.path.join(out, 'ledger', stem(a.protocol, job.name, a.dtype) + '.json')
+            atomic_write(path, ledger.dumps(summary, path))
+        if out and a.value_maps and job.seed == 0:
+            value_maps(job, run_dir, out, pairs, a.protocol, log, a.done, a.dtype)
+        updates, success = ledger.success_table(summary)
+        final = success[-1].mean(-1)
+        wall = summary['wall_clock_s']
+        rate = job.seeds * a.train_steps / wall['train'] if wall.get('train') else float('nan')
+        rows.append([job.dataset, job.agent, f'{job.seed}-{job.seed + job.seeds - 1}', f'{int(updates[-1]):,}',
+                     f'{100 * final.mean():.1f} +- {100 * final.std():.1f}',
+                     ' '.join(f'{100 * x:.0f}' for x in success[-1].mean(0)),
+                     ' '.join(f'{100 * x:.0f}' for x in success.mean((1, 2))),
+                     f'{wall["total"]:.0f} ({wall["compile"] if wall["compile"] is not None else "-"})',
+                     f'{rate:,.0f}', status])
+        write_table()  # after every job: a call cut off at its limit keeps the jobs that finished
+        return summary
+
+    # finished in an earlier call on this machine (a warm one keeps /tmp) whose summary is not in --done
+    taken = set()  # (dataset, agent, seed) of those
+    for job, run_dir in finished_here(a.work_dir, base, pairs, a.seeds, done):
+        log(f'{job.name}: finished in an earlier call; {run_dir} taken as it is')
+        done.append(finished(job, run_dir, f'done in an earlier call on this machine (in {a.work_dir})'))
+        taken |= {(job.dataset, job.agent, k) for k in range(job.seed, job.seed + job.seeds)}
+
     for planned in jobs:
         todo = remaining(planned, done)
-        if not todo:
+        seeds = {(planned.dataset, planned.agent, k) for k in range(planned.seed, planned.seed + planned.seeds)}
+        if not todo and not seeds <= taken:  # (the taken ones have their rows)
             rows.append([planned.dataset, planned.agent, f'{planned.seed}-{planned.seed + planned.seeds - 1}',
-                         '', '', '', '', '', '', f'done before (in {a.done})'])
+                         '', '', '', '', '', '', f'done before (in {a.done}' + (f' and {a.work_dir})' if seeds & taken
+                                                                                 else ')')])
         for job in todo:
             cfg = dataclasses.replace(base, env=job.dataset, agent=job.agent, seed=job.seed, seeds=job.seeds,
                                       run_dir=os.path.join(a.work_dir, stem(a.protocol, job.name, a.dtype)))
@@ -319,56 +379,34 @@ def main(argv=None, log=print):
                 os.path.join(a.dataset_dir, collect.file_stem(job.dataset) + '.npz'))
             programs = (job.dataset, job.agent, job.seeds)  # what a Trainer compiles for (runner.trainer_for)
             seeds_txt = f'{job.seed}-{job.seed + job.seeds - 1}'
-            summary_file = os.path.join(cfg.run_dir, ledger.SUMMARY_FILE)
             same = same_run(cfg)
-            if same and os.path.isfile(summary_file):
-                # finished in an earlier call on this machine (a warm one keeps /tmp) whose summary is not in --done
-                log(f'{job.name}: finished in an earlier call; {summary_file} taken as it is')
-            else:
-                # cut off by an earlier call's limit (a warm machine keeps /tmp): on from its last checkpoint,
-                # and only what is left of it is estimated
-                ckpts = os.path.join(cfg.run_dir, 'checkpoints')
-                saved = [int(d) for d in os.listdir(ckpts) if d.isdigit()] if same and os.path.isdir(ckpts) else []
-                resume_at = max(saved, default=None)
-                left_cfg = dataclasses.replace(cfg, train_steps=cfg.train_steps - (resume_at or 0))
-                est_h100 = estimate_s(job, left_cfg, have_data, programs in compiled,
-                                      sharding.mesh_size(cfg.devices, job.seeds))
-                est = scaled_estimate(est_h100, ratios)
-                left = None if a.time_budget_s is None else a.time_budget_s - (time.perf_counter() - t_start)
-                if left is not None and est > left:
-                    rows.append([job.dataset, job.agent, seeds_txt, '', '', '', '', '', '',
-                                 f'left for a later call (estimate {est:.0f} s, {max(left, 0):.0f} s left)'])
-                    log(f'{job.name}: estimate {est:.0f} s > {left:.0f} s left; left for a later call')
-                    continue
-                if resume_at is not None:
-                    cfg = dataclasses.replace(cfg, resume=cfg.run_dir)
-                    log(f'{job.name}: resuming {cfg.run_dir} from its checkpoint at update {resume_at:,}')
-                elif os.path.isdir(cfg.run_dir):
-                    shutil.rmtree(cfg.run_dir)  # cut off before its first checkpoint, or another run: start again
-                log(f'{job.name}: starting' + ('' if left is None else f' (estimate {est:.0f} s, {left:.0f} s left)'))
-                t_job = time.perf_counter()
-                train_run(cfg, log=lambda msg, n=job.name: log(f'{n}: {msg}'), source='bench/protocol.py')
-                ratios.append((time.perf_counter() - t_job) / est_h100)
-                compiled.add(programs)
+            # cut off by an earlier call's limit (a warm machine keeps /tmp): on from its last checkpoint,
+            # and only what is left of it is estimated
+            ckpts = os.path.join(cfg.run_dir, 'checkpoints')
+            saved = [int(d) for d in os.listdir(ckpts) if d.isdigit()] if same and os.path.isdir(ckpts) else []
+            resume_at = max(saved, default=None)
+            left_cfg = dataclasses.replace(cfg, train_steps=cfg.train_steps - (resume_at or 0))
+            est_h100 = estimate_s(job, left_cfg, have_data, programs in compiled,
+                                  sharding.mesh_size(cfg.devices, job.seeds))
+            est = scaled_estimate(est_h100, ratios)
+            left = None if a.time_budget_s is None else a.time_budget_s - (time.perf_counter() - t_start)
+            if left is not None and est > left:
+                rows.append([job.dataset, job.agent, seeds_txt, '', '', '', '', '', '',
+                             f'left for a later call (estimate {est:.0f} s, {max(left, 0):.0f} s left)'])
+                log(f'{job.name}: estimate {est:.0f} s > {left:.0f} s left; left for a later call')
+                continue
+            if resume_at is not None:
+                cfg = dataclasses.replace(cfg, resume=cfg.run_dir)
+                log(f'{job.name}: resuming {cfg.run_dir} from its checkpoint at update {resume_at:,}')
+            elif os.path.isdir(cfg.run_dir):
+                shutil.rmtree(cfg.run_dir)  # cut off before its first checkpoint, or another run: start again
+            log(f'{job.name}: starting' + ('' if left is None else f' (estimate {est:.0f} s, {left:.0f} s left)'))
+            t_job = time.perf_counter()
+            train_run(cfg, log=lambda msg, n=job.name: log(f'{n}: {msg}'), source='bench/protocol.py')
+            ratios.append((time.perf_counter() - t_job) / est_h100)
+            compiled.add(programs)
             collected.add(job.dataset)
-            summary = ledger.load_summary(summary_file)
-            if out:
-                os.makedirs(os.path.join(out, 'ledger'), exist_ok=True)
-                path = os.path.join(out, 'ledger', stem(a.protocol, job.name, a.dtype) + '.json')
-                atomic_write(path, ledger.dumps(summary, path))
-            if out and a.value_maps and job.seed == 0:
-                value_maps(job, cfg.run_dir, out, pairs, a.protocol, log, a.done, a.dtype)
-            updates, success = ledger.success_table(summary)
-            final = success[-1].mean(-1)
-            wall = summary['wall_clock_s']
-            rate = job.seeds * a.train_steps / wall['train'] if wall.get('train') else float('nan')
-            rows.append([job.dataset, job.agent, seeds_txt, f'{int(updates[-1]):,}',
-                         f'{100 * final.mean():.1f} +- {100 * final.std():.1f}',
-                         ' '.join(f'{100 * x:.0f}' for x in success[-1].mean(0)),
-                         ' '.join(f'{100 * x:.0f}' for x in success.mean((1, 2))),
-                         f'{wall["total"]:.0f} ({wall["compile"] if wall["compile"] is not None else "-"})',
-                         f'{rate:,.0f}', 'done'])
-            write_table()  # after every job: a call cut off at its limit keeps the jobs that finished
+            finished(job, cfg.run_dir, 'done')
     write_table()
     return rows
 

@@ -111,7 +111,8 @@ def test_protocol_runner_pairs_the_agents_and_goes_on_where_it_ended(runs, tiny_
     again = protocol.main(runs['args'] + ['--agents', 'gcivl', 'pi-gcivl', '--done', os.path.join(out, 'ledger')],
                           log=lambda *_: None)
     assert [r[-1] for r in again] == [f'done before (in {os.path.join(out, "ledger")})'] * 2
-    later = protocol.main(runs['args'] + ['--agents', 'pi-gcivl', '--seeds-per-job', '1', '--time-budget-s', '1'],
+    elsewhere = [os.path.join(runs['tmp'], 'empty') if x == runs['work'] else x for x in runs['args']]
+    later = protocol.main(elsewhere + ['--agents', 'pi-gcivl', '--seeds-per-job', '1', '--time-budget-s', '1'],
                           log=lambda *_: None)
     assert [r[2] for r in later] == ['0-0', '1-1'] and all(r[-1].startswith('left for a later call') for r in later)
     # seeds 0-1 done, then a call of 4 seeds in one job: it plans seeds 2-3 alone, never seed 0 twice
@@ -147,13 +148,43 @@ def test_protocol_takes_or_resumes_what_an_earlier_call_left_in_its_work_dir(run
                                TrainConfig(train_steps=40, eval_interval=20), True, False) > 120
     rows = protocol.main(args + ['--time-budget-s', '120'], log=lambda *_: None)
     assert [(c.run_dir, c.resume) for c in calls] == [(p_dir, p_dir)]
-    assert [r[:5] for r in rows] == [r[:5] for r in runs['rows']] and [r[-1] for r in rows] == ['done', 'done']
+    assert [r[:5] for r in rows] == [r[:5] for r in runs['rows']]
+    assert [r[-1] for r in rows] == [f'done in an earlier call on this machine (in {work})', 'done']
     # the same directories under other settings (more updates): both start over, from nothing
     calls.clear()
     i = args.index('--train-steps')
     protocol.main(args[:i + 1] + ['60'] + args[i + 2:], log=lambda *_: None)
     assert [(c.run_dir, c.resume, c.train_steps) for c in calls] == [(g_dir, None, 60), (p_dir, None, 60)]
     assert not os.path.exists(os.path.join(g_dir, 'checkpoints'))
+
+
+def test_protocol_counts_an_earlier_calls_finished_runs_whatever_this_calls_split(runs, tmp_path, monkeypatch):
+    """An earlier call on this machine ran seeds 0-1 as one job, and its summaries have not reached
+    --done; a call that plans 1-seed jobs trains none of those seeds again (the report would refuse
+    seed 0 twice), and sends the earlier summaries back in $OUT/ledger/; with 4 seeds it plans 2 and 3."""
+    work, out = str(tmp_path / 'work'), str(tmp_path / 'out')
+    shutil.copytree(runs['work'], work)
+    calls = []
+    monkeypatch.setattr(protocol, 'train_run', lambda cfg, log, source: calls.append(cfg))
+    monkeypatch.setenv('OUT', out)
+    args = [work if x == runs['work'] else x for x in runs['args']] + ['--agents', 'gcivl', 'pi-gcivl']
+    rows = protocol.main(args + ['--seeds-per-job', '1'], log=lambda *_: None)
+    assert calls == [] and [r[:5] for r in rows] == [r[:5] for r in runs['rows']]
+    assert all(r[-1] == f'done in an earlier call on this machine (in {work})' for r in rows)
+    names = ['custom_pointmaze-tiny-navigate_gcivl_seeds0-1.json', 'custom_pointmaze-tiny-navigate_pi-gcivl_seeds0-1.json']
+    assert sorted(os.listdir(os.path.join(out, 'ledger'))) == names
+    for name in names:
+        assert ledger.load_summary(os.path.join(out, 'ledger', name)) == \
+            ledger.load_summary(os.path.join(runs['out'], 'ledger', name))
+    i = args.index('--seeds')
+    more = protocol.main(args[:i + 1] + ['4'] + args[i + 2:] + ['--seeds-per-job', '1', '--time-budget-s', '1'],
+                         log=lambda *_: None)
+    assert calls == [] and [(r[1], r[2]) for r in more if r[-1].startswith('left for a later call')] == \
+        [('gcivl', '2-2'), ('pi-gcivl', '2-2'), ('gcivl', '3-3'), ('pi-gcivl', '3-3')]
+    # an earlier run of other settings (here: another update count) is not taken for this call's
+    j = args.index('--train-steps')
+    other = protocol.main(args[:j + 1] + ['60'] + args[j + 2:] + ['--time-budget-s', '1'], log=lambda *_: None)
+    assert all(r[-1].startswith('left for a later call') for r in other)
 
 
 def test_protocol_plans_only_the_seeds_not_done():
