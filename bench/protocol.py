@@ -11,7 +11,8 @@ share one dataset, collected once on the device into --dataset-dir if it is miss
 --rows runs the issue's comparisons (ROWS) in order. With --seeds-per-job 4, a row's 8 seeds
 run as two jobs per agent (seeds 0-3, then 4-7; seed k trains as a single-seed run of seed k
 would), and the report merges them into one 8-seed row; `auto` gives each agent the most
-seeds whose job fits the budget alone. An agent's later jobs of the same size in one call
+seeds whose job fits the budget alone (without its collection where the dataset is already in
+--dataset-dir, as on a machine warm from the call that collected it). An agent's later jobs of the same size in one call
 reuse its compiled programs. --done DIR skips the seeds whose
 summaries are already under DIR (results/), so a later call goes on where the last one ended:
 a job whose seeds are partly done (an earlier call ran a smaller job) trains only the rest.
@@ -60,9 +61,14 @@ ROWS = {
 
 # For --time-budget-s, on one NVIDIA H100, float32 (docs/BENCHMARKS.md): seed-updates/s of
 # 4-seed HIQL and Pi-HIQL (antmaze training; the nets are the same size on the point mazes),
-# GCIVL's and Pi-GCIVL's below, fewer seeds slower per seed (x (seeds/4)^0.3); seconds of one
-# evaluation of 4 seeds (5 tasks x 50 episodes of up to 1000 steps), of an agent's compiles
-# (once per process: its later jobs reuse them) and of a collection.
+# GCIVL's and Pi-GCIVL's below; seconds of one evaluation of 4 seeds (5 tasks x 50 episodes of
+# up to 1000 steps), of an agent's compiles (once per process: its later jobs reuse them) and of
+# a collection.
+# Fewer seeds: an update's time is a fixed part (fixed_share of 4 seeds' time) and a part per
+# seed. HIQL's float32 updates took 328 s per 100k with 4 seeds and 228 s with 2 on an H100
+# (pointmaze-medium, antmaze-giant), 185 s with 2 and 164 s with 1 on an H200 (antmaze-large):
+# a share of 0.4 gives 4 / 2 / 1 seeds 308 / 215 / 169 s on an H100. (A rate x (seeds/4)^0.3,
+# before, gave 1 seed 117 s, and a 1-seed HIQL job on the H200 ran 26 % over its estimate.)
 # A point evaluation as one whose episodes mostly run their 1000 steps (an agent that fails:
 # 4-seed HIQL on pointmaze-giant-navigate at 0-8 % success took 63 s an evaluation on an H200;
 # Pi-HIQL's 2 seeds there at 69 %, 41 s). Succeeding episodes end early, so medium's took 23-30 s
@@ -71,7 +77,9 @@ ROWS = {
 # 34 s at the 29,436 env steps/s of 1024 ant worlds on an H100 (docs/BENCHMARKS.md), then the policy.
 # Row 4's 2-seed jobs on an H100 took 22-28 s an evaluation (the estimate's 25 s for 2 seeds).
 # The ant collection as row 4's took it: 107 s for antmaze-giant-navigate's 1.1M transitions (41 s of
-# compiles), on a fresh machine.
+# compiles), on a fresh machine; antmaze-large-navigate's took 103 s on an H200. An ant job's compiles
+# (the evaluator's ant physics most of them) took 106-127 s where no cached program loaded
+# (HIQL, 1-2 seeds, H100 and H200), 55 s where they did.
 # Compiles and the point collection as the ledger's first jobs measured them (results/100k: 83 s
 # and 95 s of compiles, 45 s for the 1M-transition collection with its own compile); with them
 # and the 12 s evaluation of then, those jobs' estimates were 491 s (HIQL, 4 seeds, collection
@@ -85,7 +93,8 @@ ROWS = {
 # their float32 rate.
 ESTIMATE = dict(rate={'hiql': 1300, 'pi-hiql': 900, 'gcivl': 2500, 'pi-gcivl': 1900},
                 rate_bfloat16={'hiql': 1930, 'pi-hiql': 1280},
-                eval_s={'point': 80, 'ant': 50}, compile_s=90, collect_s={'point': 45, 'ant': 110})
+                fixed_share=0.4, eval_s={'point': 80, 'ant': 50}, compile_s={'point': 90, 'ant': 120},
+                collect_s={'point': 45, 'ant': 110})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,12 +125,15 @@ def jobs_for(pairs, seeds: int, seeds_per_job=None) -> list[Job]:
     return jobs
 
 
-def fitting_seeds(dataset: str, agent: str, cfg: TrainConfig, seeds: int, budget_s: float) -> int:
-    """The most seeds, a divisor of seeds, whose job fits budget_s alone in a call (its
-    collection and compiles included), by its estimate; 1 where none does."""
+def fitting_seeds(dataset: str, agent: str, cfg: TrainConfig, seeds: int, budget_s: float,
+                  collected: bool = False) -> int:
+    """The most seeds, a divisor of seeds, whose job fits budget_s alone in a call (its compiles
+    included, and its collection unless collected: the dataset is on disk, as on a machine still
+    warm from the call that collected it), by its estimate; 1 where none does."""
     for n in sorted((d for d in range(1, seeds + 1) if seeds % d == 0), reverse=True):
         devices = sharding.mesh_size(cfg.devices, n)
-        if estimate_s(Job(dataset, agent, 0, n), cfg, collected=False, compiled=False, devices=devices) <= budget_s:
+        if estimate_s(Job(dataset, agent, 0, n), cfg, collected=collected, compiled=False,
+                      devices=devices) <= budget_s:
             return n
     return 1
 
@@ -137,9 +149,10 @@ def estimate_s(job: Job, cfg: TrainConfig, collected: bool, compiled: bool, devi
         raise SystemExit(f'bench/protocol.py: no time estimate for {job.agent} on {job.dataset} (ESTIMATE has '
                          f'{", ".join(sorted(rates))} on {", ".join(sorted(ESTIMATE["eval_s"]))} mazes): run it '
                          'without --time-budget-s, with a number for --seeds-per-job')
-    rate = rates[job.agent] * min(1.0, (per_device / 4) ** 0.3)
-    return (0 if collected else ESTIMATE['collect_s'][body]) + (0 if compiled else ESTIMATE['compile_s']) \
-        + per_device * cfg.train_steps / rate + n_evals * ESTIMATE['eval_s'][body] * max(per_device / 4, 0.5)
+    fixed = ESTIMATE['fixed_share']
+    update_s = 4 / rates[job.agent] * (fixed + (1 - fixed) * per_device / 4)  # one update of per_device seeds
+    return (0 if collected else ESTIMATE['collect_s'][body]) + (0 if compiled else ESTIMATE['compile_s'][body]) \
+        + cfg.train_steps * update_s + n_evals * ESTIMATE['eval_s'][body] * max(per_device / 4, 0.5)
 
 
 def stem(protocol_name: str, name: str, dtype: str) -> str:
@@ -318,7 +331,10 @@ def main(argv=None, log=print):
     if a.seeds_per_job == 'auto':
         if a.time_budget_s is None:
             raise SystemExit('--seeds-per-job auto sizes jobs to --time-budget-s: give one')
-        per = lambda dataset, agent: fitting_seeds(dataset, agent, base, a.seeds, a.time_budget_s)  # noqa: E731
+        on_disk = lambda dataset: os.path.isfile(  # noqa: E731
+            os.path.join(a.dataset_dir, collect.file_stem(dataset) + '.npz'))
+        per = lambda dataset, agent: fitting_seeds(dataset, agent, base, a.seeds, a.time_budget_s,  # noqa: E731
+                                                   collected=on_disk(dataset))
     else:
         per = int(a.seeds_per_job) if a.seeds_per_job else None
     jobs = jobs_for(pairs, a.seeds, per)

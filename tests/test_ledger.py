@@ -187,6 +187,27 @@ def test_protocol_counts_an_earlier_calls_finished_runs_whatever_this_calls_spli
     assert all(r[-1].startswith('left for a later call') for r in other)
 
 
+def test_protocol_auto_sizes_a_job_without_its_collection_where_the_dataset_is_on_disk(runs, tmp_path, monkeypatch):
+    """--seeds-per-job auto on a machine that has the dataset (warm from the call that collected
+    it): a budget that fits 2 seeds' compiles, training and evaluations, but not the collection
+    too, starts a 2-seed job (a plan as on a fresh machine gives 1-seed jobs)."""
+    class Started(Exception):
+        pass
+
+    def started(cfg, log, source):
+        raise Started(cfg.seeds)
+    monkeypatch.setattr(protocol, 'train_run', started)
+    empty = [str(tmp_path / 'empty') if x == runs['work'] else x for x in runs['args']]
+    k = empty.index('--train-steps')
+    small = TrainConfig(train_steps=int(empty[k + 1]), eval_interval=int(empty[empty.index('--eval-interval') + 1]))
+    budget = protocol.estimate_s(protocol.Job('pointmaze-tiny-navigate', 'pi-gcivl', 0, 2), small, True, False) + 5
+    assert budget < protocol.estimate_s(protocol.Job('pointmaze-tiny-navigate', 'pi-gcivl', 0, 2), small, False, False)
+    with pytest.raises(Started) as got:
+        protocol.main(empty + ['--agents', 'pi-gcivl', '--seeds-per-job', 'auto', '--time-budget-s', str(budget)],
+                      log=lambda *_: None)
+    assert got.value.args == (2,)
+
+
 def test_protocol_plans_only_the_seeds_not_done():
     job = protocol.Job('pointmaze-medium-navigate', 'hiql', 0, 8)
     done = [dict(dataset=job.dataset, agent='hiql', seeds=[0, 1]), dict(dataset=job.dataset, agent='hiql', seeds=[3]),
@@ -289,13 +310,23 @@ def test_jobs_order_and_estimates():
     cfg = TrainConfig(train_steps=100_000, eval_interval=25_000)  # 4 evaluations
     est = protocol.estimate_s(jobs[1], cfg, collected=False, compiled=False)
     e = protocol.ESTIMATE
-    assert est == pytest.approx(e['collect_s']['point'] + e['compile_s'] + 4e5 / e['rate']['pi-hiql']
+    assert est == pytest.approx(e['collect_s']['point'] + e['compile_s']['point'] + 4e5 / e['rate']['pi-hiql']
                                 + 4 * e['eval_s']['point'])
     assert protocol.estimate_s(jobs[1], cfg, True, True) == pytest.approx(est - e['collect_s']['point']
-                                                                         - e['compile_s'])
-    # 4 seeds over 4 devices: one seed's work each, at one seed's (slower) rate
+                                                                         - e['compile_s']['point'])
+    # 4 seeds over 4 devices: one seed's work each, an update's fixed part and one seed's part
+    one = 4e5 / e['rate']['pi-hiql'] * (e['fixed_share'] + (1 - e['fixed_share']) / 4)
     assert protocol.estimate_s(jobs[1], cfg, True, True, devices=4) == pytest.approx(
-        1e5 / (e['rate']['pi-hiql'] * 0.25 ** 0.3) + 4 * e['eval_s']['point'] * 0.5)
+        one + 4 * e['eval_s']['point'] * 0.5)
+    # ...as one seed's job on one device; a seed's time is under 4 seeds' but over a quarter of it
+    single = protocol.Job('pointmaze-medium-navigate', 'pi-hiql', 0, 1)
+    assert protocol.estimate_s(single, cfg, True, True) == protocol.estimate_s(jobs[1], cfg, True, True, devices=4)
+    assert 1e5 / e['rate']['pi-hiql'] < one < 4e5 / e['rate']['pi-hiql']
+    # HIQL's measured 100k updates on an H100 (4 seeds 328 s, 2 seeds 228 s) within 10 % of the model
+    for seeds, measured in ((4, 328), (2, 228)):
+        hiql = protocol.Job('pointmaze-medium-navigate', 'hiql', 0, seeds)
+        train = protocol.estimate_s(hiql, cfg, True, True) - 4 * e['eval_s']['point'] * max(seeds / 4, 0.5)
+        assert abs(train / measured - 1) < 0.1, (seeds, train)
     # bfloat16: an agent at its own bfloat16 rate; GCIVL, without one, at float32's
     bf16 = dataclasses.replace(cfg, dtype='bfloat16')
     assert protocol.estimate_s(jobs[1], bf16, True, True) == pytest.approx(
@@ -303,6 +334,12 @@ def test_jobs_order_and_estimates():
     assert e['rate_bfloat16']['pi-hiql'] > 1.3 * e['rate']['pi-hiql'] and 'gcivl' not in e['rate_bfloat16']
     gcivl = protocol.Job('pointmaze-large-stitch', 'gcivl', 0, 4)
     assert protocol.estimate_s(gcivl, bf16, True, True) == protocol.estimate_s(gcivl, cfg, True, True)
+    # auto's job size: the dataset already on disk (a warm machine) leaves room for more seeds
+    ant = dict(dataset='antmaze-large-navigate', agent='pi-hiql', cfg=cfg, seeds=4)
+    fresh = protocol.estimate_s(protocol.Job('antmaze-large-navigate', 'pi-hiql', 0, 2), cfg, False, False)
+    budget = fresh - e['collect_s']['ant'] / 2
+    assert protocol.fitting_seeds(**ant, budget_s=budget) == 1
+    assert protocol.fitting_seeds(**ant, budget_s=budget, collected=True) == 2
     # a call's measured / estimated ratios scale later estimates up, never down
     assert protocol.scaled_estimate(300.0, []) == 300.0
     assert protocol.scaled_estimate(300.0, [0.64]) == 300.0
