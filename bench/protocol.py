@@ -65,10 +65,13 @@ ROWS = {
 # up to 1000 steps), of an agent's compiles (once per process: its later jobs reuse them) and of
 # a collection.
 # Fewer seeds: an update's time is a fixed part (fixed_share of 4 seeds' time) and a part per
-# seed. HIQL's float32 updates took 328 s per 100k with 4 seeds and 228 s with 2 on an H100
-# (pointmaze-medium, antmaze-giant), 185 s with 2 and 164 s with 1 on an H200 (antmaze-large):
-# a share of 0.4 gives 4 / 2 / 1 seeds 308 / 215 / 169 s on an H100. (A rate x (seeds/4)^0.3,
-# before, gave 1 seed 117 s, and a 1-seed HIQL job on the H200 ran 26 % over its estimate.)
+# seed, the share fitted to each agent's 4- and 2-seed float32 times on an H100. HIQL's 100k
+# updates took 328 s with 4 seeds and 228 s with 2 (pointmaze-medium, antmaze-giant), and on an
+# H200 185 s with 2 and 164 s with 1 (antmaze-large): 0.4 gives 4 / 2 / 1 seeds 308 / 215 /
+# 169 s on an H100. Pi-HIQL's took 441 s with 4 seeds (907 seed-updates/s) and 275-288 s with 2
+# (pointmaze-medium, -giant, antmaze-giant): 0.27. GCIVL and Pi-GCIVL have only 4-seed jobs
+# measured and take HIQL's share. (A rate x (seeds/4)^0.3, before, gave HIQL's 1 seed 117 s,
+# and a 1-seed HIQL job on the H200 ran 26 % over its estimate.)
 # A point evaluation as one whose episodes mostly run their 1000 steps (an agent that fails:
 # 4-seed HIQL on pointmaze-giant-navigate at 0-8 % success took 63 s an evaluation on an H200;
 # Pi-HIQL's 2 seeds there at 69 %, 41 s). Succeeding episodes end early, so medium's took 23-30 s
@@ -93,7 +96,8 @@ ROWS = {
 # their float32 rate.
 ESTIMATE = dict(rate={'hiql': 1300, 'pi-hiql': 900, 'gcivl': 2500, 'pi-gcivl': 1900},
                 rate_bfloat16={'hiql': 1930, 'pi-hiql': 1280},
-                fixed_share=0.4, eval_s={'point': 80, 'ant': 50}, compile_s={'point': 90, 'ant': 120},
+                fixed_share={'hiql': 0.4, 'pi-hiql': 0.27, 'gcivl': 0.4, 'pi-gcivl': 0.4},
+                eval_s={'point': 80, 'ant': 50}, compile_s={'point': 90, 'ant': 120},
                 collect_s={'point': 45, 'ant': 110})
 
 
@@ -149,7 +153,7 @@ def estimate_s(job: Job, cfg: TrainConfig, collected: bool, compiled: bool, devi
         raise SystemExit(f'bench/protocol.py: no time estimate for {job.agent} on {job.dataset} (ESTIMATE has '
                          f'{", ".join(sorted(rates))} on {", ".join(sorted(ESTIMATE["eval_s"]))} mazes): run it '
                          'without --time-budget-s, with a number for --seeds-per-job')
-    fixed = ESTIMATE['fixed_share']
+    fixed = ESTIMATE['fixed_share'][job.agent]
     update_s = 4 / rates[job.agent] * (fixed + (1 - fixed) * per_device / 4)  # one update of per_device seeds
     return (0 if collected else ESTIMATE['collect_s'][body]) + (0 if compiled else ESTIMATE['compile_s'][body]) \
         + cfg.train_steps * update_s + n_evals * ESTIMATE['eval_s'][body] * max(per_device / 4, 0.5)

@@ -315,18 +315,21 @@ def test_jobs_order_and_estimates():
     assert protocol.estimate_s(jobs[1], cfg, True, True) == pytest.approx(est - e['collect_s']['point']
                                                                          - e['compile_s']['point'])
     # 4 seeds over 4 devices: one seed's work each, an update's fixed part and one seed's part
-    one = 4e5 / e['rate']['pi-hiql'] * (e['fixed_share'] + (1 - e['fixed_share']) / 4)
+    share = e['fixed_share']['pi-hiql']
+    one = 4e5 / e['rate']['pi-hiql'] * (share + (1 - share) / 4)
     assert protocol.estimate_s(jobs[1], cfg, True, True, devices=4) == pytest.approx(
         one + 4 * e['eval_s']['point'] * 0.5)
     # ...as one seed's job on one device; a seed's time is under 4 seeds' but over a quarter of it
     single = protocol.Job('pointmaze-medium-navigate', 'pi-hiql', 0, 1)
     assert protocol.estimate_s(single, cfg, True, True) == protocol.estimate_s(jobs[1], cfg, True, True, devices=4)
     assert 1e5 / e['rate']['pi-hiql'] < one < 4e5 / e['rate']['pi-hiql']
-    # HIQL's measured 100k updates on an H100 (4 seeds 328 s, 2 seeds 228 s) within 10 % of the model
-    for seeds, measured in ((4, 328), (2, 228)):
-        hiql = protocol.Job('pointmaze-medium-navigate', 'hiql', 0, seeds)
-        train = protocol.estimate_s(hiql, cfg, True, True) - 4 * e['eval_s']['point'] * max(seeds / 4, 0.5)
-        assert abs(train / measured - 1) < 0.1, (seeds, train)
+    # the measured 100k updates on an H100 (HIQL 4 seeds 328 s, 2 seeds 228 s; Pi-HIQL 441 s, 275-288 s)
+    # within 10 % of the model
+    for agent, seeds, measured in (('hiql', 4, 328), ('hiql', 2, 228), ('pi-hiql', 4, 441), ('pi-hiql', 2, 282)):
+        job = protocol.Job('pointmaze-medium-navigate', agent, 0, seeds)
+        train = protocol.estimate_s(job, cfg, True, True) - 4 * e['eval_s']['point'] * max(seeds / 4, 0.5)
+        assert abs(train / measured - 1) < 0.1, (agent, seeds, train)
+    assert set(e['fixed_share']) == set(e['rate'])
     # bfloat16: an agent at its own bfloat16 rate; GCIVL, without one, at float32's
     bf16 = dataclasses.replace(cfg, dtype='bfloat16')
     assert protocol.estimate_s(jobs[1], bf16, True, True) == pytest.approx(
