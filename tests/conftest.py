@@ -89,13 +89,16 @@ def opened_checkpoints(monkeypatch):
     return made
 
 
-# The longest tests (minutes each on a 2-core CI box) start first, so that with
-# `-n 2 --maxschedchunk 1` the workers take the rest as they free up (longest first).
+# The longest tests (half a minute to minutes each on a 2-core CI box, with no compilation cache)
+# start first, so that with `-n 2 --maxschedchunk 1` the workers take the rest as they free up
+# and end together. Tests that share a module-scoped fixture with others of their file stay in
+# file order (moved apart, each worker would build the fixture again).
 _LONGEST_FIRST = ('test_tiny_maze_learns_in_one_program', 'test_tiny_maze_trains_resumes_and_learns',
-                  'test_trained_actor_follows_the_bfs_oracle', 'test_resume_gives_the_same_numbers',
+                  'test_four_devices_give_the_numbers_of_one', 'test_oracle_succeeds_alike_in_mjx_and_in_ogbench_env',
+                  'test_trained_actor_follows_the_bfs_oracle', 'test_folded_layer_norm_is_the_same_network',
+                  'test_tiny_antmaze_dataset_round_trips_and_the_expert_moves', 'test_resume_gives_the_same_numbers',
                   'test_interrupt_mid_chunk_saves_the_last_completed_chunk',
-                  'test_timed_checkpoints_between_evaluations',
-                  'test_four_devices_give_the_numbers_of_one')
+                  'test_timed_checkpoints_between_evaluations')
 
 
 def pytest_collection_modifyitems(items):

@@ -247,18 +247,23 @@ def test_cli_help_lists_every_field(capsys):
 
 
 def test_train_writes_atomically_and_resumes(tmp_path):
-    # env_steps=0: no PPO iteration runs (nothing to compile but the resets); the writing,
-    # the card and the resume path are what is checked here.
-    cfg = expert_train.ExpertTrainConfig(out=str(tmp_path), env_steps=0,
-                                   ppo=ppo.PPOConfig(num_envs=2, unroll_length=2, num_minibatches=1,
+    # 2 PPO iterations of 2 envs x 2 steps, then a second run with the same --out and 3
+    # iterations' steps: it resumes at iteration 2 and runs one more, not three from scratch.
+    cfg = expert_train.ExpertTrainConfig(out=str(tmp_path), env_steps=2 * 4, chunk_iterations=1, save_every_s=0.0,
+                                   ppo=ppo.PPOConfig(num_envs=2, unroll_length=2, num_minibatches=1, update_epochs=1,
                                                      policy_hidden=(8,), value_hidden=(8,)))
     logs = []
-    expert_train.train(cfg, log=logs.append)
-    assert sorted(os.listdir(tmp_path)) == ['ant_expert.npz', 'ppo_state.msgpack']
+    first = expert_train.train(cfg, log=logs.append)
+    assert sorted(os.listdir(tmp_path)) == ['ant_expert.npz', 'ppo_state.msgpack', 'progress.csv']
     card = expert_policy.load_expert_file(str(tmp_path / 'ant_expert.npz'))[3]
-    assert card['policy_hidden'] == [8] and card['env']['direction_every'] == 100 and card['env_steps'] == 0
-    expert_train.train(cfg, log=logs.append)
-    assert any(s.startswith('resumed from') for s in logs)
+    assert card['policy_hidden'] == [8] and card['env']['direction_every'] == 100
+    assert (card['env_steps'], card['iteration']) == (8, 2)
+    again = expert_train.train(dataclasses.replace(cfg, env_steps=3 * 4), log=logs.append)
+    assert 'resumed from' in ''.join(logs) and any(s.endswith('at iteration 2') for s in logs)
+    rows = (tmp_path / 'progress.csv').read_text().splitlines()
+    assert [int(r.split(',')[0]) for r in rows[1:]] == [1, 2, 3]
+    assert expert_policy.load_expert_file(str(tmp_path / 'ant_expert.npz'))[3]['iteration'] == 3
+    assert np.isfinite(first['policy_loss']) and np.isfinite(again['value_loss'])
 
 
 def test_maze_finetune_runs_from_the_shipped_policy_and_resumes(tmp_path):

@@ -93,13 +93,19 @@ def test_starts_lying_or_upright_and_steps(env):
     assert float(first.reward[up].mean()) > 0.12 and float(first.reward[~up].max()) < 0.05
 
 
-def test_maze_task_commands_like_the_collector():
+def test_maze_task_commands_like_the_collector(monkeypatch):
     """The maze fine-tune's starts (free cells), goals (vertex cells, a new one once reached)
     and command (towards the BFS oracle's subgoal: a neighbour cell one step nearer the goal,
-    or the goal itself in its cell), checked against the maze's BFS table, no physics."""
+    or the goal itself in its cell), checked against the maze's BFS table, no physics (the
+    lying pool, made by stepping the humanoid, is the model's rest pose here: the commands read
+    only the torso's xy, which init_data sets)."""
     import types
 
     from mjx_gcrl.env import mazes
+
+    def rest_pool(env, n, batch):
+        return jnp.tile(env._qpos0, (n, 1)), jnp.zeros((n, env.mj_model.nv))
+    monkeypatch.setattr(hx.HumanoidDirectionEnv, '_lying_pool', rest_pool)
     task = hx.HumanoidMazeTask(TINY, 'tiny', pool_batch=4)
     t = task.tables
     k1, k2, k3 = jax.random.split(jax.random.PRNGKey(0), 3)
@@ -151,6 +157,7 @@ def expert_dir(env, tmp_path_factory):
     return out
 
 
+@pytest.mark.slow  # its PPO run compiles the humanoid's physics for 1-2 minutes on a CPU (PPO's resume is shared with the ant's, tested in CI)
 def test_trained_file_loads_as_the_humanoid_expert(expert_dir):
     path = os.path.join(expert_dir, 'humanoid_expert.npz')
     with np.load(path) as f:
