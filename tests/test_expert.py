@@ -259,7 +259,7 @@ def test_train_writes_atomically_and_resumes(tmp_path):
     assert card['policy_hidden'] == [8] and card['env']['direction_every'] == 100
     assert (card['env_steps'], card['iteration']) == (8, 2)
     again = expert_train.train(dataclasses.replace(cfg, env_steps=3 * 4), log=logs.append)
-    assert 'resumed from' in ''.join(logs) and any(s.endswith('at iteration 2') for s in logs)
+    assert any(s.startswith('resumed from') and s.endswith('at iteration 2') for s in logs)
     rows = (tmp_path / 'progress.csv').read_text().splitlines()
     assert [int(r.split(',')[0]) for r in rows[1:]] == [1, 2, 3]
     assert expert_policy.load_expert_file(str(tmp_path / 'ant_expert.npz'))[3]['iteration'] == 3

@@ -157,7 +157,9 @@ def expert_dir(env, tmp_path_factory):
     return out
 
 
-@pytest.mark.slow  # its PPO run compiles the humanoid's physics for 1-2 minutes on a CPU (PPO's resume is shared with the ant's, tested in CI)
+# its PPO run compiles the humanoid's physics for 1-2 minutes on a CPU; the resume it also checks
+# is expert/train.py's, which test_expert.py checks on the ant in CI
+@pytest.mark.slow
 def test_trained_file_loads_as_the_humanoid_expert(expert_dir):
     path = os.path.join(expert_dir, 'humanoid_expert.npz')
     with np.load(path) as f:
