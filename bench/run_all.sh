@@ -15,8 +15,8 @@
 #   bash bench/run_all.sh ant        # ant parity (float32 matmuls), 1M ant collection, expert + oracle success
 #   bash bench/run_all.sh humanoid   # humanoid maze env steps/s (1024, 8192 worlds; medium, giant) beside the C engine on
 #                                    # one core, then MJX parity with the C engine (default and 100/50 solvers) (~8 min)
-#   bash bench/run_all.sh humanoid-expert  # the humanoid expert's PPO for HX_BUDGET s (540), resumed from runs/humanoid_expert
-#                                    # (HX_INIT; carry it), into $OUT/humanoid_expert/; HX_ARGS: more flags
+#   bash bench/run_all.sh humanoid-expert  # the humanoid expert's PPO for HX_BUDGET s (540), resumed from bench/carry/humanoid_expert
+#                                    # (HX_INIT), into $OUT/humanoid_expert/; HX_ARGS: more flags
 #   bash bench/run_all.sh humanoid-check   # that expert: speed and falls, oracle-steered success (medium, large,
 #                                    # giant; medium and large also in ogbench's env), the 1M humanoidmaze-medium-navigate
 #                                    # collection beside ogbench's loop (~9 min)
@@ -151,19 +151,20 @@ if [ "${1:-}" = humanoid ]; then
 fi
 if [ "${1:-}" = humanoid-expert ]; then
   # the humanoid expert's PPO (python -m mjx_gcrl.expert.humanoid), resumed from HX_INIT (default
-  # runs/humanoid_expert: carry it) when that holds a run; $OUT/humanoid_expert/ comes back with
-  # humanoid_expert.npz, ppo_state.msgpack and progress.csv: copy it to runs/humanoid_expert for the next call
-  src=${HX_INIT:-runs/humanoid_expert}
+  # bench/carry/humanoid_expert, where the chain's latest state is committed until the expert ships in
+  # mjx_gcrl/assets/) when that holds a run; $OUT/humanoid_expert/ comes back with humanoid_expert.npz,
+  # ppo_state.msgpack and progress.csv: copy them there and commit them for the next call
+  src=${HX_INIT:-bench/carry/humanoid_expert}
   mkdir -p "$OUT/humanoid_expert"
   [ -f "$src/ppo_state.msgpack" ] && cp "$src"/ppo_state.msgpack "$src"/humanoid_expert.npz "$src"/progress.csv "$OUT/humanoid_expert/"
   run 590 -m mjx_gcrl.expert.humanoid --out "$OUT/humanoid_expert" --time-budget-s "${HX_BUDGET:-540}" ${HX_ARGS:-}
   exit
 fi
 if [ "${1:-}" = humanoid-check ]; then
-  # the humanoid expert of MJX_GCRL_HUMANOID_EXPERT (default runs/humanoid_expert/humanoid_expert.npz: carry it):
+  # the humanoid expert of MJX_GCRL_HUMANOID_EXPERT (default bench/carry/humanoid_expert/humanoid_expert.npz):
   # its speed and falls, its oracle-steered success on the 5 tasks of medium, large and giant (HX_EPISODES
   # per task), then the 1M-transition humanoidmaze-medium-navigate collection beside the ogbench loop
-  export MJX_GCRL_HUMANOID_EXPERT=${MJX_GCRL_HUMANOID_EXPERT:-runs/humanoid_expert/humanoid_expert.npz}
+  export MJX_GCRL_HUMANOID_EXPERT=${MJX_GCRL_HUMANOID_EXPERT:-bench/carry/humanoid_expert/humanoid_expert.npz}
   run 120 bench/bench_expert.py --body humanoid --envs 1024 --steps 1000 --physics train
   run 200 bench/bench_oracle.py --body humanoid --layouts medium large giant --episodes "${HX_EPISODES:-20}"
   # the same policy in ogbench's own env (its C engine, a CPU loop, ~700 env steps/s): one episode per task
