@@ -52,6 +52,15 @@ def test_walk_reward_by_hand():
     # walking backwards at full speed earns the standing still reward, no more
     r_back, _ = hx.walk_reward(jnp.float32(1.5), jnp.float32(1.0), jnp.zeros(21), jnp.float32(-1.5), cfg)
     np.testing.assert_allclose(r_back, 1 / 6, rtol=1e-6)
+    # lunging along the command, the head between the floor and ~1.2 m (a diving gait that falls
+    # every ~50 steps: a head of 0.7, the torso tilted, 0.8 m/s) earns less than standing still,
+    # and walking upright at a third of the target speed more
+    r_lunge, _ = hx.walk_reward(jnp.float32(0.7), jnp.float32(0.8), jnp.zeros(21), jnp.float32(0.8), cfg)
+    r_walk, _ = hx.walk_reward(jnp.float32(1.5), jnp.float32(1.0), jnp.zeros(21), jnp.float32(0.5), cfg)
+    assert float(r_lunge) < 1 / 6 < float(r_walk), (float(r_lunge), float(r_walk))
+    # the move term counts by the head's height on dm_control's gaussian margin (0.35, 0.1 there)
+    _, t_low = hx.walk_reward(jnp.float32(1.05), jnp.float32(1.0), jnp.zeros(21), jnp.float32(1.5), cfg)
+    np.testing.assert_allclose(t_low['move'], (5 * 0.1 + 1) / 6, rtol=1e-5)
 
 
 @pytest.fixture(scope='module')

@@ -24,8 +24,11 @@ solver iterations, the 32 deepest contacts):
   margin 1.4: from 0 on the floor) * upright(torso z axis >= 0.9, linear margin 1.9) *
   (4 + mean control tolerance) / 5 * (5 * move + 1) / 6, where
   move = tolerance(speed along the direction >= `target_speed`, linear margin
-  `target_speed`) and speed is the torso's xy displacement along the direction over the env
-  step (0.025 s) divided by its duration;
+  `target_speed`) * tolerance(head height >= 1.4, dm_control's gaussian margin
+  `move_stand_margin`), so speed pays only on the feet (a lunge that dives along the
+  command, the head between the floor and 1.2 m, earns less than standing still), and speed
+  is the torso's xy displacement along the direction over the env step (0.025 s) divided by
+  its duration;
 - no termination (a fallen humanoid has to get up, as in the maze); truncation after
   `episode_length` steps; a new uniform direction every `direction_every` steps (OGBench: 100).
 - metrics: speed along the command, head height, and falls (steps where the head drops
@@ -68,6 +71,11 @@ class HumanoidDirectionConfig(DirectionConfig):
     from the floor. dm_control's walk has a gaussian margin of 0.35, which gives a lying
     humanoid (head at ~0.15) a reward of ~1e-12, no signal to get up, and every
     humanoidmaze episode starts lying."""
+    move_stand_margin: float = 0.35
+    """Gaussian margin (value 0.1 at one margin) of the head height below stand_height by
+    which the move term counts. Without it (speed paying at any height) PPO found a lunge:
+    the head between 0.1 and 1.2 m, a fall every ~50 steps, 0.5 m/s, and more reward than
+    standing still, since the wide standing margin pays a crouch half of standing."""
     fall_height: float = 1.0
     """A fall is counted when the head drops below this."""
     standing_frac: float = 0.5
@@ -100,7 +108,8 @@ def walk_reward(head_z, up_z, action, speed, cfg: HumanoidDirectionConfig):
     standing = tolerance(head_z, cfg.stand_height, jnp.inf, cfg.stand_margin, 'linear', 0.0)
     upright = tolerance(up_z, 0.9, jnp.inf, 1.9, 'linear', 0.0)
     control = (4.0 + tolerance(action, 0.0, 0.0, 1.0, 'quadratic', 0.0).mean()) / 5.0
-    move = (5.0 * tolerance(speed, cfg.target_speed, jnp.inf, cfg.target_speed, 'linear', 0.0) + 1.0) / 6.0
+    on_feet = tolerance(head_z, cfg.stand_height, jnp.inf, cfg.move_stand_margin)
+    move = (5.0 * tolerance(speed, cfg.target_speed, jnp.inf, cfg.target_speed, 'linear', 0.0) * on_feet + 1.0) / 6.0
     return standing * upright * control * move, dict(standing=standing, upright=upright, move=move)
 
 
