@@ -37,21 +37,23 @@ POLICIES = {
 }
 
 
-def make_run(env, policy, steps, body):
+def make_run(env, policy, steps):
     act_dim = env.act_dim
+    # the humanoid's falls are a metric (it is never terminated); the ant's are its terminations
+    falls = 'falls' in env.metric_names
 
     def run(key, w, noise, uniform):
         k_reset, k_run = jax.random.split(key)
         s = env.reset(k_reset)
 
-        def body(s, k):
+        def one_step(s, k):
             k1, k2 = jax.random.split(k)
             a = w * policy(s.obs[:-2], s.obs[-2:]) + noise * jax.random.normal(k1, (act_dim,))
             a = a + uniform * jax.random.uniform(k2, (act_dim,), minval=-1.0, maxval=1.0)
             s = env.step(s, jnp.clip(a, -1.0, 1.0))
-            return s, (s.metrics['speed'], s.metrics['falls'] if body == 'humanoid' else s.terminated)
+            return s, (s.metrics['speed'], s.metrics['falls'] if falls else s.terminated.astype(jnp.float32))
 
-        _, (speed, fell) = jax.lax.scan(body, s, jax.random.split(k_run, steps))
+        _, (speed, fell) = jax.lax.scan(one_step, s, jax.random.split(k_run, steps))
         return speed.mean(), fell.sum()
 
     return jax.jit(jax.vmap(run, in_axes=(0, None, None, None)))
@@ -83,7 +85,7 @@ def main():
             cfg = dataclasses.replace(cfg, solver_iterations=100, ls_iterations=50)
         env = task(cfg)
         label = f'{physics} ({env.mj_model.opt.iterations}/{env.mj_model.opt.ls_iterations} iterations)'
-        run = make_run(env, policy, a.steps, a.body)
+        run = make_run(env, policy, a.steps)
         for i, name in enumerate(a.policies):
             first, best, (speed, fell) = timed(run, keys, *POLICIES[name], repeats=0 if i else 1)
             secs = best if np.isfinite(best) else first

@@ -131,3 +131,44 @@ def test_xla_cache_carries_compiles_to_a_fresh_cache(tmp_path):
     with pytest.raises(SystemExit, match='not a jax cache entry'):
         xla_cache.unpack(str(bad), str(tmp_path / 'd'))
     assert not (tmp_path / 'escape-cache').exists()
+
+
+def test_bench_expert_counts_each_bodys_falls():
+    """bench_expert's falls column: the humanoid's `falls` metric (it is never terminated), the
+    ant's terminations; both from a scripted env, one fall / termination every 3rd step."""
+    from typing import NamedTuple
+
+    import jax
+    import jax.numpy as jnp
+
+    from bench.bench_expert import make_run
+
+    class S(NamedTuple):
+        obs: jax.Array
+        t: jax.Array
+        terminated: jax.Array
+        metrics: dict
+
+    class Scripted:
+        act_dim = 2
+
+        def __init__(self, metric_names):
+            self.metric_names = metric_names
+
+        def _state(self, t):
+            every3 = (t % 3) == 0
+            metrics = {'speed': jnp.float32(0.5)}
+            if 'falls' in self.metric_names:
+                metrics['falls'] = every3.astype(jnp.float32)
+            return S(jnp.zeros(4), t, every3 & ('falls' not in self.metric_names), metrics)
+
+        def reset(self, key):
+            return self._state(jnp.int32(1))
+
+        def step(self, s, a):
+            return self._state(s.t + 1)
+
+    policy = lambda obs, direction: jnp.zeros(2)
+    for names in (('speed', 'falls'), ('speed', 'ctrl_cost')):
+        speed, fell = make_run(Scripted(names), policy, 9)(jax.random.split(jax.random.PRNGKey(0), 2), 1.0, 0.0, 0.0)
+        assert fell.tolist() == [3.0, 3.0] and speed.tolist() == [0.5, 0.5], (names, fell, speed)
