@@ -6,7 +6,7 @@ and uniformly random actions) measured in the same run; under the physics the ex
 trained with (the maze body's MJX solver budget) and under the model's own 100 / 50 iterations.
 Falls: the ant's terminations (flipped, or its torso out of its height range); the
 humanoid's head dropping through its fall height (1.0; its episodes start lying as often as
-its training's did, so the speed includes getting up).
+its training's did, so the speed includes getting up). Reward: the training task's, per step.
 
   python bench/bench_expert.py [--envs 1024] [--steps 1000] [--expert PATH] [--physics train model]
   python bench/bench_expert.py --body humanoid --expert runs/humanoid_expert/humanoid_expert.npz
@@ -51,10 +51,11 @@ def make_run(env, policy, steps):
             a = w * policy(s.obs[:-2], s.obs[-2:]) + noise * jax.random.normal(k1, (act_dim,))
             a = a + uniform * jax.random.uniform(k2, (act_dim,), minval=-1.0, maxval=1.0)
             s = env.step(s, jnp.clip(a, -1.0, 1.0))
-            return s, (s.metrics['speed'], s.metrics['falls'] if falls else s.terminated.astype(jnp.float32))
+            return s, (s.metrics['speed'], s.metrics['falls'] if falls else s.terminated.astype(jnp.float32),
+                       s.reward)
 
-        _, (speed, fell) = jax.lax.scan(one_step, s, jax.random.split(k_run, steps))
-        return speed.mean(), fell.sum()
+        _, (speed, fell, reward) = jax.lax.scan(one_step, s, jax.random.split(k_run, steps))
+        return speed.mean(), fell.sum(), reward.mean()
 
     return jax.jit(jax.vmap(run, in_axes=(0, None, None, None)))
 
@@ -87,17 +88,19 @@ def main():
         label = f'{physics} ({env.mj_model.opt.iterations}/{env.mj_model.opt.ls_iterations} iterations)'
         run = make_run(env, policy, a.steps)
         for i, name in enumerate(a.policies):
-            first, best, (speed, fell) = timed(run, keys, *POLICIES[name], repeats=0 if i else 1)
+            first, best, (speed, fell, reward) = timed(run, keys, *POLICIES[name], repeats=0 if i else 1)
             secs = best if np.isfinite(best) else first
-            speed, fell = np.asarray(speed), np.asarray(fell)
+            speed, fell, reward = np.asarray(speed), np.asarray(fell), np.asarray(reward)
             rows.append([name, label, f'{speed.mean():.3f}', f'{speed.std():.3f}',
-                         f'{fell.sum() / (a.envs * a.steps) * 1000:.2f}', f'{a.envs * a.steps / secs:,.0f}'])
+                         f'{fell.sum() / (a.envs * a.steps) * 1000:.2f}', f'{reward.mean():.3f}',
+                         f'{a.envs * a.steps / secs:,.0f}'])
             print(rows[-1], flush=True)
     ft = card.get('finetune')
     steps = f'{card.get("env_steps", 0):,} open-floor' + (f' + {ft["env_steps"]:,} maze' if ft else '')
     table(f'{a.body} expert ({steps} training steps): {a.envs} envs x {a.steps} steps, '
           f'new direction every {trained.direction_every} on {jax.devices()[0].device_kind}',
-          ['policy', 'physics', 'speed along direction m/s', 'std over envs', 'falls per 1000 steps', 'env steps/s'],
+          ['policy', 'physics', 'speed along direction m/s', 'std over envs', 'falls per 1000 steps',
+           'reward per step (its training task)', 'env steps/s'],
           rows, 'bench_expert.md')
 
 

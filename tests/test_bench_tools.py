@@ -1,5 +1,7 @@
 """The HLO accounting behind bench/profile_train.py, on hand-written HLO, and bench config specs."""
 
+import numpy as np
+
 from bench.common import hlo_index
 
 MODULE = '''HloModule m
@@ -135,7 +137,8 @@ def test_xla_cache_carries_compiles_to_a_fresh_cache(tmp_path):
 
 def test_bench_expert_counts_each_bodys_falls():
     """bench_expert's falls column: the humanoid's `falls` metric (it is never terminated), the
-    ant's terminations; both from a scripted env, one fall / termination every 3rd step."""
+    ant's terminations; both from a scripted env, one fall / termination every 3rd step. Its
+    reward column: the mean of the steps' rewards (0.1 t at steps t = 2..10: 0.6)."""
     from typing import NamedTuple
 
     import jax
@@ -147,6 +150,7 @@ def test_bench_expert_counts_each_bodys_falls():
         obs: jax.Array
         t: jax.Array
         terminated: jax.Array
+        reward: jax.Array
         metrics: dict
 
     class Scripted:
@@ -160,7 +164,8 @@ def test_bench_expert_counts_each_bodys_falls():
             metrics = {'speed': jnp.float32(0.5)}
             if 'falls' in self.metric_names:
                 metrics['falls'] = every3.astype(jnp.float32)
-            return S(jnp.zeros(4), t, every3 & ('falls' not in self.metric_names), metrics)
+            return S(jnp.zeros(4), t, every3 & ('falls' not in self.metric_names), 0.1 * t.astype(jnp.float32),
+                     metrics)
 
         def reset(self, key):
             return self._state(jnp.int32(1))
@@ -170,5 +175,7 @@ def test_bench_expert_counts_each_bodys_falls():
 
     policy = lambda obs, direction: jnp.zeros(2)
     for names in (('speed', 'falls'), ('speed', 'ctrl_cost')):
-        speed, fell = make_run(Scripted(names), policy, 9)(jax.random.split(jax.random.PRNGKey(0), 2), 1.0, 0.0, 0.0)
+        speed, fell, reward = make_run(Scripted(names), policy, 9)(jax.random.split(jax.random.PRNGKey(0), 2),
+                                                                   1.0, 0.0, 0.0)
         assert fell.tolist() == [3.0, 3.0] and speed.tolist() == [0.5, 0.5], (names, fell, speed)
+        np.testing.assert_allclose(reward, [0.6, 0.6], rtol=1e-6)
