@@ -157,7 +157,11 @@ if [ "${1:-}" = humanoid-expert ]; then
   src=${HX_INIT:-bench/carry/humanoid_expert}
   mkdir -p "$OUT/humanoid_expert"
   [ -f "$src/ppo_state.msgpack" ] && cp "$src"/ppo_state.msgpack "$src"/humanoid_expert.npz "$src"/progress.csv "$OUT/humanoid_expert/"
+  # the compile cache's entries before and after: programs compiled (a miss writes one) rather than loaded
+  entries() { ls "${JAX_COMPILATION_CACHE_DIR:-/nonexistent}" 2>/dev/null | grep -c -- '-cache$'; }
+  before=$(entries)
   run 590 -m mjx_gcrl.expert.humanoid --out "$OUT/humanoid_expert" --time-budget-s "${HX_BUDGET:-540}" ${HX_ARGS:-}
+  echo "xla_cache: $before entries before the run, $(( $(entries) - before )) written by it (compiled, not loaded)" | tee -a "$OUT/bench.log"
   exit
 fi
 if [ "${1:-}" = humanoid-check ]; then

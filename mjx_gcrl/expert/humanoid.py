@@ -40,6 +40,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
+import time
 
 import jax
 import jax.numpy as jnp
@@ -252,7 +253,11 @@ def main(argv=None):
 
     cfg = tyro.cli(HumanoidExpertConfig, args=argv)
     try:
-        train(cfg, make_task(cfg), log=lambda s: print(s, flush=True))
+        t0 = time.perf_counter()
+        task = make_task(cfg)
+        print(f'built the task (its model and {cfg.env.reset_pool} lying starts) in {time.perf_counter() - t0:.1f} s',
+              flush=True)
+        train(cfg, task, log=lambda s: print(s, flush=True))
     except ValueError as e:
         sys.exit(f'error: {e}')
 

@@ -125,7 +125,7 @@ def train(cfg: ExpertTrainConfig, env=None, log=print) -> dict:
     metrics, last_save, chunk_s, header = {}, time.perf_counter(), 0.0, None
     log(f'PPO on {jax.devices()[0].device_kind}: {cfg.ppo.num_envs} envs x {cfg.ppo.unroll_length} steps = '
         f'{per_iter:,} env steps per iteration, {cfg.chunk_iterations} iterations per line; '
-        f'the first line waits for compilation')
+        f'the first line waits for compilation (set up in {time.perf_counter() - t_start:.1f} s)')
     if jax.default_backend() == 'cpu' and cfg.ppo.num_envs > CPU_ENVS_WARN and (os.cpu_count() or 1) <= 4:
         log(f'warning: {cfg.ppo.num_envs} envs on a {os.cpu_count()}-core CPU: a run this wide has hung here for good '
             "in jaxlib's batched LAPACK Cholesky (MJX's solver), whose batch waits for XLA's CPU thread pool from "
