@@ -135,7 +135,7 @@ def test_xla_cache_carries_compiles_to_a_fresh_cache(tmp_path):
     assert not (tmp_path / 'escape-cache').exists()
 
 
-def test_bench_expert_counts_each_bodys_falls():
+def test_bench_expert_counts_each_bodys_falls_and_its_reward():
     """bench_expert's falls column: the humanoid's `falls` metric (it is never terminated), the
     ant's terminations; both from a scripted env, one fall / termination every 3rd step. Its
     reward column: the mean of the steps' rewards (0.1 t at steps t = 2..10: 0.6)."""
