@@ -129,7 +129,9 @@ def train(cfg: ExpertTrainConfig, env=None, log=print) -> dict:
     if jax.default_backend() == 'cpu' and cfg.ppo.num_envs > CPU_ENVS_WARN and (os.cpu_count() or 1) <= 4:
         log(f'warning: {cfg.ppo.num_envs} envs on a {os.cpu_count()}-core CPU: a run this wide has hung here for good '
             "in jaxlib's batched LAPACK Cholesky (MJX's solver), whose batch waits for XLA's CPU thread pool from "
-            f'inside it; use {CPU_ENVS_WARN} envs or fewer on this machine, or a GPU')
+            f"inside it; use {CPU_ENVS_WARN} envs or fewer on this machine, or a GPU. The humanoid's batched MJX "
+            "step also hung from ~50 worlds in XLA's CPU runtime and ran with its YNNPACK fusions off, "
+            'XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type= (not measured on PPO)')
 
     def save():
         it = int(ts.iteration)
