@@ -5,9 +5,8 @@ dataset recipes' action noise (0.2 navigate/stitch, 1.0 explore) and two baselin
 and uniformly random actions) measured in the same run; under the physics the expert was
 trained with (the maze body's MJX solver budget) and under the model's own 100 / 50 iterations.
 Falls: the ant's terminations (flipped, or its torso out of its height range); the
-humanoid's head dropping through its fall height (1.0), with no termination, as in the maze
-(its training ends an episode there); its episodes start lying as often as its training's
-did, so the speed includes getting up. Reward: the training task's, per step.
+humanoid's head dropping through its fall height (1.0; its episodes start lying as often as
+its training's did, so the speed includes getting up). Reward: the training task's, per step.
 
   python bench/bench_expert.py [--envs 1024] [--steps 1000] [--expert PATH] [--physics train model]
   python bench/bench_expert.py --body humanoid --expert runs/humanoid_expert/humanoid_expert.npz
@@ -40,8 +39,7 @@ POLICIES = {
 
 def make_run(env, policy, steps):
     act_dim = env.act_dim
-    # the humanoid's falls are a metric (it runs on after one, main() turns its termination
-    # off); the ant's are its terminations
+    # the humanoid's falls are a metric (it is never terminated); the ant's are its terminations
     falls = 'falls' in env.metric_names
 
     def run(key, w, noise, uniform):
@@ -86,8 +84,6 @@ def main():
                                   ls_iterations=solver.get('ls_iterations'))
         if physics == 'model':
             cfg = dataclasses.replace(cfg, solver_iterations=100, ls_iterations=50)
-        if hasattr(cfg, 'terminate_on_fall'):  # the humanoid as in the maze: up again after a fall
-            cfg = dataclasses.replace(cfg, terminate_on_fall=False)
         env = task(cfg)
         label = f'{physics} ({env.mj_model.opt.iterations}/{env.mj_model.opt.ls_iterations} iterations)'
         run = make_run(env, policy, a.steps)

@@ -63,29 +63,6 @@ def test_walk_reward_by_hand():
     np.testing.assert_allclose(t_low['move'], (5 * 0.1 + 1) / 6, rtol=1e-5)
 
 
-def test_a_fall_ends_the_episode_lying_does_not():
-    """Termination is the head dropping through fall_height (1.0), not its being low: a lying
-    start runs on, and gets up, and only a fall once up ends it; without terminate_on_fall
-    (the maze's behaviour) the fall is counted and the episode runs on."""
-    import types
-
-    def step(head_before, head_after, terminate=True):
-        me = types.SimpleNamespace(cfg=hx.HumanoidDirectionConfig(terminate_on_fall=terminate), dt=0.025)
-        ob = lambda h: jnp.zeros(67).at[hx.HEAD_Z].set(h).at[hx.UP_Z].set(1.0)  # noqa: E731
-        rest = types.SimpleNamespace(qpos=jnp.zeros(28))
-        s = types.SimpleNamespace(obs=jnp.concatenate([ob(head_before), jnp.array([1.0, 0.0])]), data=rest,
-                                  direction=jnp.array([1.0, 0.0]))
-        _, terminated, m = hx.HumanoidDirectionEnv.reward(me, s, rest, ob(head_after), jnp.zeros(21))
-        return bool(terminated), float(m['falls'])
-
-    assert step(1.3, 0.9) == (True, 1.0)
-    assert step(1.0, 0.99) == (True, 1.0)
-    assert step(0.3, 0.2) == (False, 0.0)  # lying
-    assert step(0.9, 1.1) == (False, 0.0)  # getting up
-    assert step(1.3, 1.05) == (False, 0.0)  # low but up
-    assert step(1.3, 0.9, terminate=False) == (False, 1.0)
-
-
 @pytest.fixture(scope='module')
 def env():
     return hx.HumanoidDirectionEnv(TINY, pool_batch=4)

@@ -29,12 +29,10 @@ solver iterations, the 32 deepest contacts):
   command, the head between the floor and 1.2 m, earns less than standing still), and speed
   is the torso's xy displacement along the direction over the env step (0.025 s) divided by
   its duration;
-- termination (`terminate_on_fall`) when the head drops through `fall_height`: a humanoid
-  that starts lying is not ended for lying, only for falling once it is up, so it still
-  learns to get up (every maze episode starts lying), and a fall costs all the reward to
-  come (each step's is in [0, 1]) rather than the steps spent getting up again; truncation
-  after `episode_length` steps; a new uniform direction every `direction_every` steps
-  (OGBench: 100).
+- no termination (a fallen humanoid has to get up, as in the maze; ending the episode when
+  the head dropped through 1 m taught PPO to stay crouched below 1 m, standing still, where
+  nothing ends it); truncation after `episode_length` steps; a new uniform direction every
+  `direction_every` steps (OGBench: 100).
 - metrics: speed along the command, head height, and falls (steps where the head drops
   through `fall_height`), per step.
 """
@@ -83,11 +81,6 @@ class HumanoidDirectionConfig(DirectionConfig):
     standing still, since the wide standing margin pays a crouch half of standing."""
     fall_height: float = 1.0
     """A fall is counted when the head drops below this."""
-    terminate_on_fall: bool = True
-    """End the episode at a fall (no bootstrap). Without it, PPO kept a gait of falling and
-    getting up (15-16 falls per 1000 steps at 0.6 m/s after 67M env steps): the cost of a
-    fall was only the get-up's lower reward. Measuring a policy as it runs in the maze (no
-    termination there) turns it off: `bench/bench_expert.py` does."""
     standing_frac: float = 0.5
     """Share of episodes that start upright (the rest start lying, as in the maze)."""
     reset_pool: int = 4096
@@ -175,8 +168,8 @@ class HumanoidDirectionEnv(DirectionTask):
         speed = jnp.dot(data.qpos[:2] - s.data.qpos[:2], s.direction) / self.dt
         reward, terms = walk_reward(obs[HEAD_Z], obs[UP_Z], action, speed, cfg)
         falls = (s.obs[HEAD_Z] >= cfg.fall_height) & (obs[HEAD_Z] < cfg.fall_height)
-        metrics = dict(speed=speed, head_height=obs[HEAD_Z], falls=falls.astype(jnp.float32), **terms)
-        return reward, falls & cfg.terminate_on_fall, metrics
+        return reward, jnp.zeros((), bool), dict(speed=speed, head_height=obs[HEAD_Z], falls=falls.astype(jnp.float32),
+                                                 **terms)
 
 
 class HumanoidMazeTask(HumanoidDirectionEnv):
