@@ -5,8 +5,9 @@ dataset recipes' action noise (0.2 navigate/stitch, 1.0 explore) and two baselin
 and uniformly random actions) measured in the same run; under the physics the expert was
 trained with (the maze body's MJX solver budget) and under the model's own 100 / 50 iterations.
 Falls: the ant's terminations (flipped, or its torso out of its height range); the
-humanoid's head dropping through its fall height (1.0; its episodes start lying as often as
-its training's did, so the speed includes getting up). Reward: the training task's, per step.
+humanoid's head dropping through its fall height (`HumanoidDirectionConfig.fall_height`, 0.5 m,
+whatever the file was trained with: a metric, not part of training; its episodes start lying
+as often as its training's did, so the speed includes getting up). Reward: the training task's, per step.
 
   python bench/bench_expert.py [--envs 1024] [--steps 1000] [--expert PATH] [--physics train model]
   python bench/bench_expert.py --body humanoid --expert runs/humanoid_expert/humanoid_expert.npz
@@ -75,7 +76,7 @@ def main():
     card = expert_policy.load_expert_file(path, a.body)[3]
     task_cfg, task = TASKS[a.body]
     trained = task_cfg(**{k: v for k, v in card.get('env', {}).items()
-                          if k in {f.name for f in dataclasses.fields(task_cfg)}})
+                          if k in {f.name for f in dataclasses.fields(task_cfg)} - {'fall_height'}})
     keys = jax.random.split(jax.random.PRNGKey(0), a.envs)
     rows = []
     for physics in a.physics:

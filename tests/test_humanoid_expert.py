@@ -63,6 +63,26 @@ def test_walk_reward_by_hand():
     np.testing.assert_allclose(t_low['move'], (5 * 0.1 + 1) / 6, rtol=1e-5)
 
 
+def test_a_fall_is_the_head_dropping_to_the_floor_not_a_stride():
+    """falls: the head dropping through fall_height (0.5 m), once; a stride that dips the head
+    from 1.4 to 0.7 m is not one, nor lying still or getting up."""
+    import types
+
+    def falls(head_before, head_after):
+        me = types.SimpleNamespace(cfg=hx.HumanoidDirectionConfig(), dt=0.025)
+        ob = lambda h: jnp.zeros(67).at[hx.HEAD_Z].set(h).at[hx.UP_Z].set(1.0)  # noqa: E731
+        rest = types.SimpleNamespace(qpos=jnp.zeros(28))
+        s = types.SimpleNamespace(obs=jnp.concatenate([ob(head_before), jnp.array([1.0, 0.0])]), data=rest,
+                                  direction=jnp.array([1.0, 0.0]))
+        _, terminated, m = hx.HumanoidDirectionEnv.reward(me, s, rest, ob(head_after), jnp.zeros(21))
+        assert not bool(terminated)  # a fallen humanoid gets up, as in the maze
+        return float(m['falls'])
+
+    assert falls(0.6, 0.4) == 1.0 and falls(0.5, 0.49) == 1.0
+    assert falls(1.2, 0.7) == 0.0  # a stride's dip
+    assert falls(0.3, 0.2) == 0.0 and falls(0.4, 0.6) == 0.0 and falls(0.4, 0.3) == 0.0  # lying, getting up
+
+
 @pytest.fixture(scope='module')
 def env():
     return hx.HumanoidDirectionEnv(TINY, pool_batch=4)

@@ -79,8 +79,10 @@ class HumanoidDirectionConfig(DirectionConfig):
     which the move term counts. Without it (speed paying at any height) PPO found a lunge:
     the head between 0.1 and 1.2 m, a fall every ~50 steps, 0.5 m/s, and more reward than
     standing still, since the wide standing margin pays a crouch half of standing."""
-    fall_height: float = 1.0
-    """A fall is counted when the head drops below this."""
+    fall_height: float = 0.5
+    """A fall is counted when the head drops below this. The walking gaits PPO finds here dip
+    the head to 0.65-0.8 m every stride (a fall line at 1 m counted each stride as a fall);
+    a fall takes it to ~0.1 m."""
     standing_frac: float = 0.5
     """Share of episodes that start upright (the rest start lying, as in the maze)."""
     reset_pool: int = 4096
