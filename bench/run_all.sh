@@ -16,7 +16,8 @@
 #   bash bench/run_all.sh humanoid   # humanoid maze env steps/s (1024, 8192 worlds; medium, giant) beside the C engine on
 #                                    # one core, then MJX parity with the C engine (default and 100/50 solvers) (~8 min)
 #   bash bench/run_all.sh humanoid-expert  # the humanoid expert's PPO for HX_BUDGET s (540), resumed from bench/carry/humanoid_expert
-#                                    # (HX_INIT), into $OUT/humanoid_expert/; HX_ARGS: more flags
+#                                    # (HX_INIT), into $OUT/humanoid_expert/; HX_MAZE=medium: the maze fine-tune, from
+#                                    # bench/carry/humanoid_maze into $OUT/humanoid_maze/; HX_ARGS: more flags
 #   bash bench/run_all.sh humanoid-check   # that expert: speed and falls, oracle-steered success (medium, large,
 #                                    # giant; medium and large also in ogbench's env), the 1M humanoidmaze-medium-navigate
 #                                    # collection beside ogbench's loop (~9 min)
@@ -154,13 +155,17 @@ if [ "${1:-}" = humanoid-expert ]; then
   # bench/carry/humanoid_expert, where the chain's latest state is committed until the expert ships in
   # mjx_gcrl/assets/) when that holds a run; $OUT/humanoid_expert/ comes back with humanoid_expert.npz,
   # ppo_state.msgpack and progress.csv: copy them there and commit them for the next call
-  src=${HX_INIT:-bench/carry/humanoid_expert}
-  mkdir -p "$OUT/humanoid_expert"
-  [ -f "$src/ppo_state.msgpack" ] && cp "$src"/ppo_state.msgpack "$src"/humanoid_expert.npz "$src"/progress.csv "$OUT/humanoid_expert/"
+  # HX_MAZE=<layout>: the maze fine-tune instead, its own chain (bench/carry/humanoid_maze, into
+  # $OUT/humanoid_maze/), started from the open-floor chain's state when it holds no run yet
+  name=humanoid_expert; maze=()
+  [ -n "${HX_MAZE:-}" ] && name=humanoid_maze && maze=(--maze "$HX_MAZE" --init bench/carry/humanoid_expert)
+  src=${HX_INIT:-bench/carry/$name}
+  mkdir -p "$OUT/$name"
+  [ -f "$src/ppo_state.msgpack" ] && cp "$src"/ppo_state.msgpack "$src"/humanoid_expert.npz "$src"/progress.csv "$OUT/$name/"
   # the compile cache's entries before and after: programs compiled (a miss writes one) rather than loaded
   entries() { ls "${JAX_COMPILATION_CACHE_DIR:-/nonexistent}" 2>/dev/null | grep -c -- '-cache$'; }
   before=$(entries)
-  run 590 -m mjx_gcrl.expert.humanoid --out "$OUT/humanoid_expert" --time-budget-s "${HX_BUDGET:-540}" ${HX_ARGS:-}
+  run 590 -m mjx_gcrl.expert.humanoid --out "$OUT/$name" --time-budget-s "${HX_BUDGET:-540}" ${maze[@]+"${maze[@]}"} ${HX_ARGS:-}
   echo "xla_cache: $before entries before the run, $(( $(entries) - before )) written by it (compiled, not loaded)" | tee -a "$OUT/bench.log"
   exit
 fi

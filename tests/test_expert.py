@@ -246,6 +246,21 @@ def test_cli_help_lists_every_field(capsys):
         assert f in text
 
 
+def test_progress_csv_refuses_another_tasks_columns(tmp_path):
+    """A run resumed in the same --out appends under its header; a run of another task (the
+    maze fine-tune's extra goals column) is refused, not appended out of line."""
+    path = str(tmp_path / 'progress.csv')
+    header = expert_train.log_progress(path, dict(iteration=1, speed=0.5), None, echo=False)
+    expert_train.log_progress(path, dict(iteration=2, speed=0.6), header, echo=False)
+    expert_train.log_progress(path, dict(iteration=3, speed=0.7), None, echo=False)  # a resume
+    with open(path) as f:
+        assert f.read().splitlines() == ['iteration,speed', '1,0.5', '2,0.6', '3,0.7']
+    with pytest.raises(ValueError, match=r'columns of another task \(goals differ\).*another --out'):
+        expert_train.log_progress(path, dict(iteration=4, speed=0.7, goals=0.1), None, echo=False)
+    with open(path) as f:
+        assert len(f.read().splitlines()) == 4
+
+
 def test_train_writes_atomically_and_resumes(tmp_path):
     # 2 PPO iterations of 2 envs x 2 steps, then a second run with the same --out and 3
     # iterations' steps: it resumes at iteration 2 and runs one more, not three from scratch.

@@ -60,7 +60,8 @@ def _card(cfg: ExpertTrainConfig, env, env_steps: int, iteration: int, metrics: 
                 solver=dict(iterations=int(opt.iterations), ls_iterations=int(opt.ls_iterations)),
                 normalize_obs=cfg.ppo.normalize_obs, obs=getattr(env, 'obs_desc', 'concat(qpos[2:], qvel, direction)'),
                 env_steps=env_steps, iteration=iteration, train_speed=metrics.get('env/speed'),
-                env=dataclasses.asdict(cfg.env), ppo=dataclasses.asdict(cfg.ppo), seed=cfg.seed)
+                env=dataclasses.asdict(cfg.env), ppo=dataclasses.asdict(cfg.ppo), seed=cfg.seed,
+                **({'maze': cfg.maze} if getattr(cfg, 'maze', None) else {}))
 
 
 def _resume_blob(ts):
@@ -83,6 +84,12 @@ def log_progress(csv_path: str, row: dict, header: list | None, log=print, echo:
         if not os.path.isfile(csv_path):
             with open(csv_path, 'w') as f:
                 f.write(','.join(header) + '\n')
+        else:
+            with open(csv_path) as f:
+                had = f.readline().strip().split(',')
+            if had != header:
+                raise ValueError(f'{csv_path} holds the columns of another task ({", ".join(sorted(set(had) ^ set(header)))} '
+                                 'differ): give this run another --out (with --init naming that run, to continue it)')
     with open(csv_path, 'a') as f:
         f.write(','.join(str(row[k]) for k in header) + '\n')
     return header
