@@ -30,7 +30,7 @@ solver iterations, the 32 deepest contacts):
   is the torso's xy displacement along the direction over the env step (0.025 s) divided by
   its duration;
 - no termination (a fallen humanoid has to get up, as in the maze; ending the episode when
-  the head dropped through 1 m taught PPO to stay crouched below 1 m, standing still, where
+  the head dropped through 1 m taught PPO to hold a crouch below 1 m, not moving, where
   nothing ends it); truncation after `episode_length` steps; a new uniform direction every
   `direction_every` steps (OGBench: 100).
 - metrics: speed along the command, head height, and falls (steps where the head drops
