@@ -120,6 +120,23 @@ def test_ppo_learns_toy_task():
     assert int(ts.iteration) == 55
 
 
+def test_a_runs_first_episodes_end_at_spread_times():
+    """PPO starts its envs with the env's first_reset where it has one; the direction task's
+    draws each episode's step counter from [0, episode_length), so the first truncations (at
+    step episode_length - t) are spread, not one step for every env; later resets start at 0."""
+    class Marked(_Toy):
+        def first_reset(self, key):
+            return self.reset(key).replace(t=jnp.full((), 7, jnp.int32))
+    agent = ppo.PPO(Marked(), ppo.PPOConfig(num_envs=8, unroll_length=2, num_minibatches=2, policy_hidden=(8,),
+                                            value_hidden=(8,)))
+    assert (np.asarray(agent.init(jax.random.PRNGKey(0)).env_state.t) == 7).all()
+    env = direction.DirectionEnv(direction.DirectionEnvConfig(episode_length=40))
+    keys = jax.random.split(jax.random.PRNGKey(0), 256)
+    t = np.asarray(jax.jit(jax.vmap(env.first_reset))(keys).t)
+    assert t.min() >= 0 and t.max() < 40 and len(set(t.tolist())) > 30, t
+    assert (np.asarray(jax.jit(jax.vmap(env.reset))(keys).t) == 0).all()
+
+
 def test_ppo_ratio_starts_at_one():
     # The rollout's stored log-probs are the loss's log-probs at the same params and statistics.
     agent = _toy_ppo()

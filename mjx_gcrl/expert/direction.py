@@ -159,6 +159,15 @@ class DirectionTask:
                         terminated=jnp.zeros((), bool), truncated=jnp.zeros((), bool), final_obs=obs,
                         metrics={k: zero for k in self.metric_names}, goal=goal)
 
+    def first_reset(self, key) -> DirState:
+        """reset(key) with the step counter drawn uniformly from [0, episode_length): a run's
+        first episodes end at spread times, so a batch of envs is not truncated and restarted
+        all in one step every episode_length steps (the humanoid's open floor, which has no
+        termination, otherwise gave PPO an iteration of nothing but starts every 50). PPO
+        starts its envs with it."""
+        k_t, key = jax.random.split(key)
+        return self.reset(key).replace(t=jax.random.randint(k_t, (), 0, self.cfg.episode_length))
+
     def step(self, s: DirState, action) -> DirState:
         cfg = self.cfg
         action = jnp.clip(action, -1.0, 1.0)

@@ -18,6 +18,8 @@ Conventions:
   act on one env, and `S` has `obs`, `reward`, `terminated`, `truncated`, `final_obs` (the
   observation the step reached, before an automatic reset) and `metrics` (a dict of
   per-step scalars averaged into the logs). The env resets itself when an episode ends.
+  An env with `first_reset(key) -> S` starts the run's envs with it instead of `reset`
+  (e.g. episodes of spread lengths, so the envs do not all restart in one step).
 - Policy: tanh-Gaussian. The network gives the mean and softplus(.) + min_std of a Gaussian
   over pre-tanh actions u; the env receives tanh(u). PPO's ratio only needs log-probs of the
   stored u, where the tanh Jacobian cancels, so the ratio is that of the Gaussian over u;
@@ -247,7 +249,8 @@ class PPO:
         k_pi, k_v, k_env, key = jax.random.split(key, 4)
         x = jnp.zeros((1, self.env.obs_dim))
         params = dict(policy=self.policy.init(k_pi, x)['params'], value=self.value.init(k_v, x)['params'])
-        env_state = jax.vmap(self.env.reset)(jax.random.split(k_env, self.cfg.num_envs))
+        first = getattr(self.env, 'first_reset', self.env.reset)
+        env_state = jax.vmap(first)(jax.random.split(k_env, self.cfg.num_envs))
         # Statistics of the first observations, so that the first rollout does not see every
         # feature divided by the empty statistics' 1e-3 (and clipped to +-10).
         norm = Normalizer.create(self.env.obs_dim)
