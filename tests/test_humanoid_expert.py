@@ -63,6 +63,24 @@ def test_walk_reward_by_hand():
     np.testing.assert_allclose(t_low['move'], (5 * 0.1 + 1) / 6, rtol=1e-5)
 
 
+def test_default_target_speed_pays_the_pace_the_longest_tasks_need():
+    """The move term is full from target_speed on, so a policy gains nothing from walking
+    faster. Each evaluation task of medium and large has to be walked, cell centre to cell
+    centre along the BFS path, within its episode (2,000 steps of 0.025 s): large's longest
+    (19 cells, 76 m) needs 1.52 m/s on average, more than the 1.5 m/s this default once was."""
+    from mjx_gcrl.env import mazes
+    from mjx_gcrl.env.humanoid import HumanoidMazeEnv
+
+    target = hx.HumanoidDirectionConfig().target_speed
+    dt = HumanoidMazeEnv.frame_skip * 0.005
+    for name in ('medium', 'large'):
+        maze = mazes.load_maze(name)
+        seconds = HumanoidMazeEnv.default_episode_length(maze) * dt
+        for start, goal in maze.tasks:
+            cells = int(maze.dist[maze.cell_index[tuple(start)], maze.cell_index[tuple(goal)]])
+            assert cells * mazes.MAZE_UNIT / seconds < target, (name, start, goal, cells)
+
+
 def test_a_fall_is_the_head_dropping_to_the_floor_not_a_stride():
     """falls: the head dropping through fall_height (0.5 m), once; a stride that dips the head
     from 1.4 to 0.7 m is not one, nor lying still or getting up."""

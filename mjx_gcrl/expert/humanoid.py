@@ -64,9 +64,11 @@ HEAD_Z, UP_Z = 21, 36
 class HumanoidDirectionConfig(DirectionConfig):
     """The humanoid's open-floor direction-following task (module docstring)."""
 
-    target_speed: float = 1.5
+    target_speed: float = 3.0
     """Speed along the command (m/s) from which the move term is full. A humanoidmaze episode
-    (2,000 steps of 0.025 s) crosses the medium maze's longest task at ~1 m/s."""
+    is 2,000 steps of 0.025 s (50 s): medium's longest task (10 cells, 40 m) needs 0.8 m/s on
+    average, large's (19 cells, 76 m) 1.52 m/s, getting up and turns included, so the term
+    has to keep paying for speed past 1.5 m/s."""
     stand_height: float = 1.4
     """Head height from which the standing term is full (dm_control's)."""
     stand_margin: float = 1.4
