@@ -152,8 +152,8 @@ if [ "${1:-}" = humanoid ]; then
 fi
 if [ "${1:-}" = humanoid-expert ]; then
   # the humanoid expert's PPO (python -m mjx_gcrl.expert.humanoid), resumed from HX_INIT (default
-  # bench/carry/humanoid_expert, where the chain's latest state is committed until the expert ships in
-  # mjx_gcrl/assets/) when that holds a run; $OUT/humanoid_expert/ comes back with humanoid_expert.npz,
+  # bench/carry/humanoid_expert, where the chain's latest state is committed; a link's policy
+  # ships when its humanoid_expert.npz is copied to mjx_gcrl/assets/) when that holds a run; $OUT/humanoid_expert/ comes back with humanoid_expert.npz,
   # ppo_state.msgpack and progress.csv: copy them there and commit them for the next call
   # HX_MAZE=<layout>: the maze fine-tune instead, its own chain (bench/carry/humanoid_maze, into
   # $OUT/humanoid_maze/), started from the open-floor chain's state when it holds no run yet
@@ -170,10 +170,9 @@ if [ "${1:-}" = humanoid-expert ]; then
   exit
 fi
 if [ "${1:-}" = humanoid-check ]; then
-  # the humanoid expert of MJX_GCRL_HUMANOID_EXPERT (default bench/carry/humanoid_expert/humanoid_expert.npz):
+  # the humanoid expert of MJX_GCRL_HUMANOID_EXPERT (default the shipped mjx_gcrl/assets/humanoid_expert.npz):
   # its speed and falls, its oracle-steered success on the 5 tasks of medium, large and giant (HX_EPISODES
   # per task), then the 1M-transition humanoidmaze-medium-navigate collection beside the ogbench loop
-  export MJX_GCRL_HUMANOID_EXPERT=${MJX_GCRL_HUMANOID_EXPERT:-bench/carry/humanoid_expert/humanoid_expert.npz}
   run 120 bench/bench_expert.py --body humanoid --envs 1024 --steps 1000 --physics train
   run 200 bench/bench_oracle.py --body humanoid --layouts medium large giant --episodes "${HX_EPISODES:-20}"
   # the same policy in ogbench's own env (its C engine, a CPU loop, ~700 env steps/s): one episode per task

@@ -260,3 +260,49 @@ def test_tiny_humanoidmaze_collects_loads_and_trains(expert_dir, tmp_path, monke
         assert len(f.read().splitlines()) == 3  # header + 2 chunks
     with open(os.path.join(run, 'summary.json')) as f:
         assert json.load(f)['dataset'] == name
+
+
+def test_shipped_humanoid_expert_loads_as_the_collectors_expert(monkeypatch):
+    """mjx_gcrl/assets/humanoid_expert.npz: the humanoid expert the collector uses when
+    MJX_GCRL_HUMANOID_EXPERT is unset, trained under the task's current reward, and its
+    action follows the commanded direction."""
+    from mjx_gcrl.expert import check_expert
+    monkeypatch.delenv('MJX_GCRL_HUMANOID_EXPERT', raising=False)
+    assert expert_policy.expert_path('humanoid') == expert_policy.asset_path('humanoid')
+    check_expert('humanoid')
+    _, _, _, card = expert_policy.load_expert_file(body='humanoid')
+    assert card['body'] == 'humanoid' and card['obs_dim'] == 69 and card['act_dim'] == 21
+    assert card['env']['target_speed'] == hx.HumanoidDirectionConfig().target_speed
+    assert card['env_steps'] >= 100_000_000
+    policy = expert_policy.load_expert(body='humanoid')
+    obs = jnp.zeros((4, 67)).at[:, hx.HEAD_Z].set(1.4).at[:, hx.UP_Z].set(1.0)
+    dirs = jnp.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+    act = np.asarray(policy(obs, dirs))
+    assert act.shape == (4, 21) and np.isfinite(act).all() and np.abs(act).max() <= 1.0
+    assert np.abs(act[0] - act[2]).max() > 0.1, 'the action ignores the commanded direction'
+
+
+def shipped_walk(path=None, steps=200, n=4):
+    """Speed along the command (per env) and falls of `path` (default: the shipped expert),
+    deterministic, from upright starts on the open floor, one command per env."""
+    policy = expert_policy.load_expert(path, body='humanoid')
+    env = hx.HumanoidDirectionEnv(dataclasses.replace(TINY, standing_frac=1.0, direction_every=steps,
+                                                      episode_length=steps + 1), pool_batch=4)
+
+    def run(key):
+        def one(s, _):
+            s = env.step(s, policy(s.obs[:-2], s.obs[-2:]))
+            return s, (s.metrics['speed'], s.metrics['falls'])
+        _, (speed, falls) = jax.lax.scan(one, env.reset(key), None, length=steps)
+        return speed.mean(), falls.sum()
+
+    speed, falls = jax.jit(jax.vmap(run))(jax.random.split(jax.random.PRNGKey(3), n))
+    return np.asarray(speed), float(np.sum(falls))
+
+
+@pytest.mark.slow  # the humanoid's step compiles for about 2 minutes on a CPU
+def test_shipped_humanoid_expert_walks_along_the_command():
+    # measured on the 2-core CPU: 1.35-1.72 m/s per env, 1.52 on average, no fall; the chain's
+    # iteration-380 policy (trained under a move term full from 1.5 m/s): 0.71-1.10, 0.85, no fall
+    speed, falls = shipped_walk()
+    assert falls == 0 and (speed > 1.2).all() and speed.mean() > 1.3, (speed, falls)
