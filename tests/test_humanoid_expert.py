@@ -284,25 +284,19 @@ def test_shipped_humanoid_expert_loads_as_the_collectors_expert(monkeypatch):
 
 def shipped_walk(path=None, steps=200, n=4):
     """Speed along the command (per env) and falls of `path` (default: the shipped expert),
-    deterministic, from upright starts on the open floor, one command per env."""
+    deterministic, from upright starts on the open floor, one command per env, measured as
+    bench/bench_expert.py measures it."""
+    from bench.bench_expert import make_run
     policy = expert_policy.load_expert(path, body='humanoid')
     env = hx.HumanoidDirectionEnv(dataclasses.replace(TINY, standing_frac=1.0, direction_every=steps,
                                                       episode_length=steps + 1), pool_batch=4)
-
-    def run(key):
-        def one(s, _):
-            s = env.step(s, policy(s.obs[:-2], s.obs[-2:]))
-            return s, (s.metrics['speed'], s.metrics['falls'])
-        _, (speed, falls) = jax.lax.scan(one, env.reset(key), None, length=steps)
-        return speed.mean(), falls.sum()
-
-    speed, falls = jax.jit(jax.vmap(run))(jax.random.split(jax.random.PRNGKey(3), n))
+    speed, falls, _ = make_run(env, policy, steps)(jax.random.split(jax.random.PRNGKey(3), n), 1.0, 0.0, 0.0)
     return np.asarray(speed), float(np.sum(falls))
 
 
 @pytest.mark.slow  # the humanoid's step compiles for about 2 minutes on a CPU
 def test_shipped_humanoid_expert_walks_along_the_command():
-    # measured on the 2-core CPU: 1.35-1.72 m/s per env, 1.52 on average, no fall; the chain's
-    # iteration-380 policy (trained under a move term full from 1.5 m/s): 0.71-1.10, 0.85, no fall
+    # measured on the 2-core CPU: 1.45-1.71 m/s per env, 1.57 on average, no fall; the chain's
+    # iteration-380 policy (trained under a move term full from 1.5 m/s): 0.54-1.04, 0.89, no fall
     speed, falls = shipped_walk()
     assert falls == 0 and (speed > 1.2).all() and speed.mean() > 1.3, (speed, falls)
