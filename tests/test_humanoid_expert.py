@@ -1,7 +1,8 @@
-"""The humanoid's expert: its reward against dm_control's tolerance by hand, the open-floor
-direction task's starts and steps, the maze fine-tune's oracle commands, a PPO run written /
-resumed / loaded, the refusal to collect without a policy file, and a tiny humanoidmaze
-dataset collected with the trained file, loaded by ogbench and trained on.
+"""The humanoid's expert: its reward against dm_control's tolerance by hand and against the
+pace of the evaluation tasks, the open-floor direction task's starts and steps, the maze
+fine-tune's oracle commands, a PPO run written / resumed / loaded, the refusal to collect
+without a policy file, a tiny humanoidmaze dataset collected with the trained file, loaded by
+ogbench and trained on, and the shipped expert: loaded as the collector's, and its walk.
 
 One small env (a 4-state lying pool) serves the env checks; the PPO run is 4 envs x 4 steps."""
 
