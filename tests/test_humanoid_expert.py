@@ -70,10 +70,10 @@ def test_default_target_speed_pays_the_pace_the_longest_tasks_need():
     centre along the BFS path, within its episode (2,000 steps of 0.025 s): large's longest
     (19 cells, 76 m) needs 1.52 m/s on average, more than the 1.5 m/s this default once was."""
     from mjx_gcrl.env import mazes
-    from mjx_gcrl.env.humanoid import HumanoidMazeEnv
+    from mjx_gcrl.env.humanoid import HumanoidMazeEnv, build_humanoid_spec
 
     target = hx.HumanoidDirectionConfig().target_speed
-    dt = HumanoidMazeEnv.frame_skip * 0.005
+    dt = HumanoidMazeEnv.frame_skip * float(build_humanoid_spec(None).compile().opt.timestep)
     for name in ('medium', 'large'):
         maze = mazes.load_maze(name)
         seconds = HumanoidMazeEnv.default_episode_length(maze) * dt
