@@ -6,7 +6,8 @@ The dataset is generated once on the device (the MJX collector with the shipped 
 timed: the 1M-transition collection figure) and shared by both agents. The agents then
 train in alternating chunks of `--chunk` scanned, seed-vmapped updates until the budget
 is spent, so both end at the same number of updates; then they are evaluated (5 tasks x
---eval-episodes episodes per seed, 1000 steps, in MJX). Rows are written to $OUT after
+--eval-episodes episodes per seed, OGBench's episode length (1000 steps; the humanoid's 2000,
+giant 4000), in MJX). Rows are written to $OUT after
 every phase, so a run cut short still leaves its collection and training figures.
 
 Compile time is hidden where the program allows: the agents' training chunks compile in
