@@ -3,7 +3,8 @@
   python bench/antmaze_train.py --env antmaze-large-navigate --seeds 4 --time-budget-s 300
 
 The dataset is generated once on the device (the MJX collector with the shipped expert,
-timed: the 1M-transition collection figure) and shared by both agents. The agents then
+timed: the 1M-transition collection figure; with --ogbench-steps, tabled beside that many
+steps of ogbench's own env loop on one core) and shared by both agents. The agents then
 train in alternating chunks of `--chunk` scanned, seed-vmapped updates until the budget
 is spent, so both end at the same number of updates; then they are evaluated (5 tasks x
 --eval-episodes episodes per seed, OGBench's episode length (1000 steps; the humanoid's 2000,
@@ -15,10 +16,15 @@ parallel threads, and the evaluation compiles in a thread while the agents train
 with the same networks (HIQL and Pi-HIQL differ only in their loss) are evaluated as one
 program: their parameters stacked along the seed axis, one rollout of every episode of
 both, one compile instead of two.
+
+--ledger writes each agent's results-ledger summary (protocol custom: the updates it reached,
+one evaluation at the end) to $OUT/ledger/; committed under results/custom/, the report
+(python -m mjx_gcrl.report results/) gives the comparison its row.
 """
 
 import argparse
 import concurrent.futures
+import dataclasses
 import json
 import os
 import time
@@ -27,8 +33,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from bench.bench_collect import ogbench_steps_per_s
 from bench.common import table
-from mjx_gcrl import collect
+from bench.protocol import Job, stem
+from mjx_gcrl import collect, ledger
 from mjx_gcrl.config import TrainConfig
 from mjx_gcrl.runner import atomic_write
 from mjx_gcrl.trainer import Trainer, dataset_from_episodes, eval_keys, seed_keys
@@ -70,6 +78,19 @@ def evaluation_states(states):
         return None
 
 
+def write_summary(cfg, updates, per_task, transitions, wall_clock_s):
+    """One agent's ledger summary (protocol custom: `updates` updates, evaluated once at the
+    end; per_task [seeds, tasks]) into $OUT/ledger/, named as bench/protocol.py names its jobs'."""
+    cfg = dataclasses.replace(cfg, train_steps=updates, eval_interval=updates, protocol='custom')
+    summary = ledger.make_summary(cfg, [(updates, per_task)], dataset_transitions=transitions, num_devices=1,
+                                  wall_clock_s=wall_clock_s, source='bench/antmaze_train.py')
+    name = stem('custom', Job(cfg.env, cfg.agent, cfg.seed, cfg.seeds).name, cfg.dtype)
+    path = os.path.join(os.environ['OUT'], 'ledger', name + '.json')
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    atomic_write(path, ledger.dumps(summary, path))
+    print(f'ledger summary: {path}', flush=True)
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument('--env', default='antmaze-large-navigate')
@@ -81,7 +102,14 @@ def main():
     p.add_argument('--eval-episodes', type=int, default=50)
     p.add_argument('--dtype', default='float32')
     p.add_argument('--num-episodes', type=int, default=None, help='dataset size override (default: the card)')
+    p.add_argument('--ogbench-steps', type=int, default=0,
+                   help="time this many steps of ogbench's own env (its C engine, a Python loop on one core, random "
+                        'actions) and table the collection beside that loop (0: not)')
+    p.add_argument('--ledger', action='store_true',
+                   help="write each agent's ledger summary (protocol custom: its updates, one evaluation at the "
+                        'end) to $OUT/ledger/, to commit under results/custom/')
     a = p.parse_args()
+    t_call = time.perf_counter()
     dev = jax.devices()[0].device_kind
     log = dict(env=a.env, device=dev, seeds=a.seeds, dtype=a.dtype, chunk=a.chunk)
 
@@ -106,6 +134,15 @@ def main():
     log['collect'] = dict(episodes=n_eps, transitions=n_tr, compile_s=t_comp, run_s=t_run, per_s=n_tr / t_run)
     print(f'collect {a.env}: {n_tr:,} transitions in {t_run:.1f} s ({n_tr / t_run:,.0f}/s), compile {t_comp:.0f} s',
           flush=True)
+    if a.ogbench_steps:
+        sps = ogbench_steps_per_s(recipe.body, recipe.maze, a.ogbench_steps)
+        log['collect']['ogbench_steps_per_s'] = sps
+        table(f'{a.env}: {n_eps} episodes x {recipe.episode_steps} steps on {dev}',
+              ['collector', 'compile s', 'run s', 'transitions/s', 'vs ogbench'],
+              [[f'ogbench CPU env loop (1 core, random actions, {a.ogbench_steps} steps timed; baseline)', '-',
+                f'{n_tr / sps:.1f} (est.)', f'{sps:,.0f}', '1.0x'],
+               ['MJX collector (the expert, one call)', f'{t_comp:.1f}', f'{t_run:.1f}', f'{n_tr / t_run:,.0f}',
+                f'{n_tr / t_run / sps:.1f}x']], f'collect_{a.env}.md')
     _save('antmaze_train.json', log)
 
     keys = seed_keys(tr0.cfg)
@@ -179,6 +216,9 @@ def main():
         per_seed = per_task.mean(-1)
         log['eval'][ag] = dict(per_task=per_task.tolist(), eval_s=t_ev)
         _save('antmaze_train.json', log)
+        if a.ledger and os.environ.get('OUT'):
+            write_summary(trainers[ag].cfg, steps, per_task, n_tr, dict(
+                total=time.perf_counter() - t_call, compile=comp[ag], train=train_s[ag], eval=t_ev))
         rows.append([ag, a.seeds, steps, f'{a.seeds * timed_updates / max(train_s[ag], 1e-9):,.0f}',
                      f'{100 * per_seed.mean():.1f} +- {100 * per_seed.std():.1f}',
                      ' '.join(f'{100 * x:.0f}' for x in per_task.mean(0)), f'{t_ev:.0f}'])

@@ -26,7 +26,8 @@
 #   bash bench/run_all.sh precision  # bfloat16's float32 ends: error at trained scale and updates/s, beside OLD's program (~7 min)
 #   bash bench/run_all.sh reference  # learning parity beside the reference implementations in REF (~8 min; REF_AGENTS, REF_SEEDS, REF_STEPS)
 #   bash bench/run_all.sh ant-train  # HIQL beside Pi-HIQL on antmaze-large-navigate (ENV=... for another maze, e.g.
-#                                    # pointmaze-medium-navigate; DTYPE, BUDGET), 4 seeds, equal updates in a time budget
+#                                    # pointmaze-medium-navigate; DTYPE, BUDGET), 4 seeds, equal updates in a time budget;
+#                                    # the collection beside ogbench's loop; ledger summaries in $OUT/ledger/
 #   bash bench/run_all.sh zoo        # every agent: seed-updates/s of 8 seeds (ZOO_CONFIGS) beside HIQL's on GPU 0, while
 #                                    # the others train each agent 50k updates x 4 seeds on pointmaze-medium-navigate and
 #                                    # evaluate it, published 1M figures beside (~9 min on 8 GPUs; ZOO_AGENTS, ZOO_STEPS)
@@ -213,9 +214,11 @@ if [ "${1:-}" = eval ]; then
 fi
 if [ "${1:-}" = ant-train ]; then
   # collection ~70 s, the two training compiles in parallel ~30 s, one joint evaluation (its
-  # compile hidden behind training) ~60 s: the rest of the call trains
+  # compile hidden behind training) ~60 s: the rest of the call trains. The collection is tabled
+  # beside OGB_STEPS steps of ogbench's CPU loop, and each agent's ledger summary (protocol
+  # custom) goes to $OUT/ledger/, to commit under results/custom/
   run 570 bench/antmaze_train.py --env "${ENV:-antmaze-large-navigate}" --seeds 4 --time-budget-s "${BUDGET:-300}" \
-      --dtype "${DTYPE:-float32}"
+      --dtype "${DTYPE:-float32}" --ogbench-steps "${OGB_STEPS:-2000}" --ledger
   exit
 fi
 run 120 bench/bench_collect.py --walls local --repeats 1 --ogbench-steps 5000

@@ -595,3 +595,25 @@ def test_committed_summaries_make_the_docs_table(monkeypatch):
         docs = f.read()
     assert report.table_md(report.merge(loaded)) == docs, \
         'docs/results/results.md is stale: python -m mjx_gcrl.report results/ --out docs/results'
+
+
+def test_antmaze_train_writes_one_summary_per_agent_at_its_updates(tmp_path, monkeypatch):
+    """bench/antmaze_train.py --ledger: a time-budgeted comparison's summary names the updates
+    the agent reached (not TrainConfig's 1M) as its only evaluation, is protocol custom, and
+    loads into the report's row with the seeds' success as given."""
+    from bench.antmaze_train import write_summary
+    monkeypatch.setenv('OUT', str(tmp_path))
+    cfg = TrainConfig(env='humanoidmaze-medium-navigate', agent='pi-hiql', seeds=2, eval_interval=1000,
+                      log_interval=1000, protocol='100k')
+    per_task = np.array([[0.2, 0.4, 0.6, 0.8, 1.0], [0.0, 0.2, 0.2, 0.4, 0.2]])
+    write_summary(cfg, 7000, per_task, 2_002_000, dict(total=500.0, compile=30.0, train=250.0, eval=60.0))
+    path = tmp_path / 'ledger' / 'custom_humanoidmaze-medium-navigate_pi-hiql_seeds0-1.json'
+    s = ledger.load_summary(str(path))
+    assert s['protocol'] == 'custom' and s['updates'] == 7000 and s['seeds'] == [0, 1]
+    assert s['config_changes']['train']['train_steps'] == 7000
+    assert s['config_changes']['train']['eval_interval'] == 7000
+    assert [e['updates'] for e in s['evaluations']] == [7000]
+    assert np.allclose(s['evaluations'][0]['success'], per_task)
+    assert s['dataset_transitions'] == 2_002_000 and s['source'] == 'bench/antmaze_train.py'
+    (row,) = report.merge(report.load([str(tmp_path / 'ledger')]))
+    assert np.isclose(row.final.mean(), per_task.mean())
