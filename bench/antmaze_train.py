@@ -134,8 +134,12 @@ def main():
     log['collect'] = dict(episodes=n_eps, transitions=n_tr, compile_s=t_comp, run_s=t_run, per_s=n_tr / t_run)
     print(f'collect {a.env}: {n_tr:,} transitions in {t_run:.1f} s ({n_tr / t_run:,.0f}/s), compile {t_comp:.0f} s',
           flush=True)
-    if a.ogbench_steps:
-        sps = ogbench_steps_per_s(recipe.body, recipe.maze, a.ogbench_steps)
+    try:
+        sps = a.ogbench_steps and ogbench_steps_per_s(recipe.body, recipe.maze, a.ogbench_steps)
+    except (ImportError, OSError) as e:  # no ogbench here: the run goes on without its baseline
+        print(f'ogbench baseline unavailable: {e}', flush=True)
+        sps = None
+    if sps:
         log['collect']['ogbench_steps_per_s'] = sps
         table(f'{a.env}: {n_eps} episodes x {recipe.episode_steps} steps on {dev}',
               ['collector', 'compile s', 'run s', 'transitions/s', 'vs ogbench'],
