@@ -37,7 +37,8 @@ PUBLISHED = tuple(
         'antmaze-medium-navigate': 96, 'antmaze-large-navigate': 91, 'antmaze-giant-navigate': 65,
         'antmaze-teleport-navigate': 42, 'antmaze-medium-stitch': 94, 'antmaze-large-stitch': 67,
         'antmaze-teleport-stitch': 36, 'antmaze-medium-explore': 37, 'antmaze-large-explore': 4,
-        'antmaze-teleport-explore': 42})
+        'antmaze-teleport-explore': 42, 'humanoidmaze-medium-navigate': 89, 'humanoidmaze-large-navigate': 49,
+        'humanoidmaze-giant-navigate': 12})
     + _rows(OGBENCH, 'gcivl', 1_000_000, {
         'pointmaze-medium-navigate': 63, 'pointmaze-large-navigate': 45, 'pointmaze-giant-navigate': 0})
     + _rows(PI_HIQL, 'pi-hiql', 1_000_000, {
