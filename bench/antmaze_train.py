@@ -109,6 +109,8 @@ def main():
                    help="write each agent's ledger summary (protocol custom: its updates, one evaluation at the "
                         'end) to $OUT/ledger/, to commit under results/custom/')
     a = p.parse_args()
+    if a.ledger and not os.environ.get('OUT'):
+        p.error('--ledger writes its summaries to $OUT/ledger/: set OUT')
     t_call = time.perf_counter()
     dev = jax.devices()[0].device_kind
     log = dict(env=a.env, device=dev, seeds=a.seeds, dtype=a.dtype, chunk=a.chunk)
@@ -220,7 +222,7 @@ def main():
         per_seed = per_task.mean(-1)
         log['eval'][ag] = dict(per_task=per_task.tolist(), eval_s=t_ev)
         _save('antmaze_train.json', log)
-        if a.ledger and os.environ.get('OUT'):
+        if a.ledger:
             write_summary(trainers[ag].cfg, steps, per_task, n_tr, dict(
                 total=time.perf_counter() - t_call, compile=comp[ag], train=train_s[ag], eval=t_ev))
         rows.append([ag, a.seeds, steps, f'{a.seeds * timed_updates / max(train_s[ag], 1e-9):,.0f}',
