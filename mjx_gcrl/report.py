@@ -228,12 +228,17 @@ def curves_figure(rows: list[Row]):
             ax.plot(r.updates, mean, marker='o', markersize=3, color=colour[r.agent],
                     linestyle='-' if r.dtype == 'float32' else '--',
                     label=f'{r.agent} ({r.protocol}, {_dtype_part(r.dtype)}{len(r.seeds)} seeds)')
-            ax.fill_between(r.updates, np.clip(mean - std, 0, 100), np.clip(mean + std, 0, 100),
-                            color=colour[r.agent], alpha=0.2 if r.dtype == 'float32' else 0.1, linewidth=0)
+            lo, hi = np.clip(mean - std, 0, 100), np.clip(mean + std, 0, 100)
+            if len(r.updates) == 1:  # one evaluation (a time-budgeted run): its band as a bar, a band has no width
+                ax.vlines(r.updates, lo, hi, color=colour[r.agent], alpha=0.4, linewidth=6)
+            else:
+                ax.fill_between(r.updates, lo, hi, color=colour[r.agent],
+                                alpha=0.2 if r.dtype == 'float32' else 0.1, linewidth=0)
         ax.set_title(dataset, fontsize=10)
         ax.set_xlabel('updates')
         ax.set_ylabel('success % (ours)')
         ax.set_ylim(-2, 102)
+        ax.set_xlim(left=0)  # from no updates: a single evaluation is not a panel of its own scale
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     for ax in list(axes.flat)[len(datasets):]:
