@@ -172,8 +172,8 @@ if [ "${1:-}" = humanoid-expert ]; then
 fi
 if [ "${1:-}" = humanoid-check ]; then
   # the humanoid expert of MJX_GCRL_HUMANOID_EXPERT (default the shipped mjx_gcrl/assets/humanoid_expert.npz):
-  # the 1M-transition humanoidmaze-medium-navigate collection beside the ogbench loop (needs the ogbench and
-  # gymnasium wheels; on an H200 the collection compiled in 111 s and ran in 35 s), the expert's oracle-steered
+  # the 1M-transition humanoidmaze-medium-navigate collection beside the ogbench loop (needs the wheels of
+  # ogbench, gymnasium, farama-notifications, cloudpickle and imageio; on an H200 the collection compiled in 111 s and ran in 35 s), the expert's oracle-steered
   # success on the 5 tasks of HX_LAYOUTS (HX_EPISODES per task; one layout's compile and 100 worlds of
   # medium's 2000 steps took 138 s on an H200, so one layout fits this call), then its speed and falls
   run 250 bench/bench_collect.py --dataset humanoidmaze-medium-navigate --walls local --ogbench-steps 2000 --repeats 1

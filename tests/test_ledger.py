@@ -617,3 +617,17 @@ def test_antmaze_train_writes_one_summary_per_agent_at_its_updates(tmp_path, mon
     assert s['dataset_transitions'] == 2_002_000 and s['source'] == 'bench/antmaze_train.py'
     (row,) = report.merge(report.load([str(tmp_path / 'ledger')]))
     assert np.isclose(row.final.mean(), per_task.mean())
+    # its curve is one point, drawn from no updates, its seeds' spread a bar at that point
+    pytest.importorskip('matplotlib')
+    fig, panels = report.curves_figure([row])
+    ax = panels['humanoidmaze-medium-navigate']
+    (line,) = ax.get_lines()
+    np.testing.assert_allclose(line.get_xdata(), [7000])
+    np.testing.assert_allclose(line.get_ydata(), [100 * per_task.mean()])
+    assert ax.get_xlim()[0] == 0
+    per_seed = 100 * per_task.mean(1)
+    (bar,) = ax.collections
+    np.testing.assert_allclose(bar.get_segments()[0], [[7000, per_seed.mean() - per_seed.std()],
+                                                       [7000, per_seed.mean() + per_seed.std()]])
+    import matplotlib.pyplot as plt
+    plt.close(fig)
