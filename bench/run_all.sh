@@ -19,8 +19,7 @@
 #                                    # (HX_INIT), into $OUT/humanoid_expert/; HX_MAZE=medium: the maze fine-tune, from
 #                                    # bench/carry/humanoid_maze into $OUT/humanoid_maze/; HX_ARGS: more flags
 #   bash bench/run_all.sh humanoid-check   # the 1M humanoidmaze-medium-navigate collection beside ogbench's loop,
-#                                    # that expert's oracle-steered success (HX_LAYOUTS, default giant), its speed
-#                                    # and falls (~9 min)
+#                                    # then the shipped expert's oracle-steered success (HX_LAYOUTS, default giant) (~7 min)
 #   bash bench/run_all.sh fused      # bar 2: the frozen passes as fused kernels, alone and in the update, then a profile (~8 min)
 #   bash bench/run_all.sh train      # bar 2: TRAIN_CONFIGS beside the host loop, then a kernel profile (PROFILE_OPTIONS, e.g. foldout; default: the default program) (~4 min)
 #   bash bench/run_all.sh precision  # bfloat16's float32 ends: error at trained scale and updates/s, beside OLD's program (~7 min)
@@ -173,12 +172,13 @@ fi
 if [ "${1:-}" = humanoid-check ]; then
   # the humanoid expert of MJX_GCRL_HUMANOID_EXPERT (default the shipped mjx_gcrl/assets/humanoid_expert.npz):
   # the 1M-transition humanoidmaze-medium-navigate collection beside the ogbench loop (needs the wheels of
-  # ogbench, gymnasium, farama-notifications, cloudpickle and imageio; on an H200 the collection compiled in 111 s and ran in 35 s), the expert's oracle-steered
-  # success on the 5 tasks of HX_LAYOUTS (HX_EPISODES per task; one layout's compile and 100 worlds of
-  # medium's 2000 steps took 138 s on an H200, so one layout fits this call), then its speed and falls
-  run 250 bench/bench_collect.py --dataset humanoidmaze-medium-navigate --walls local --ogbench-steps 2000 --repeats 1
+  # ogbench, gymnasium, farama-notifications, cloudpickle, imageio and glfw; on a fresh H200 the collection
+  # compiled in 156 s and the script took 250 s), then the expert's oracle-steered success on the 5 tasks of
+  # HX_LAYOUTS (HX_EPISODES per task; giant's 100 worlds of 4000 steps took 131 s with compiling on an H100,
+  # so one layout fits this call). Its speed and falls over 1024 envs are bench/bench_expert.py's own call
+  # (five policies: 300 s and more on an H200)
+  run 300 bench/bench_collect.py --dataset humanoidmaze-medium-navigate --walls local --ogbench-steps 2000 --repeats 1
   run 200 bench/bench_oracle.py --body humanoid --layouts ${HX_LAYOUTS:-giant} --episodes "${HX_EPISODES:-20}"
-  run 110 bench/bench_expert.py --body humanoid --envs 1024 --steps 1000 --physics train
   fold
   exit
 fi
