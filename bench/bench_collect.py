@@ -232,7 +232,7 @@ def main():
             sps = ogbench_steps_per_s(recipe.body, recipe.maze, a.ogbench_steps)
             rows.append(['ogbench CPU env loop (1 core, baseline)', '-', '-', f'{n * recipe.episode_steps / sps:.1f} (est.)',
                          f'{sps:,.0f}', '1.0x'])
-        except (ImportError, ModuleNotFoundError, OSError) as e:
+        except (ImportError, OSError) as e:  # ModuleNotFoundError is an ImportError
             print(f'ogbench baseline unavailable: {e}', flush=True)
             sps = None
     for walls, integ, solver in itertools.product(a.walls, a.integrators, a.solvers):

@@ -152,9 +152,10 @@ if [ "${1:-}" = humanoid ]; then
 fi
 if [ "${1:-}" = humanoid-expert ]; then
   # the humanoid expert's PPO (python -m mjx_gcrl.expert.humanoid), resumed from HX_INIT (default
-  # bench/carry/humanoid_expert, where the chain's latest state is committed; a link's policy
-  # ships when its humanoid_expert.npz is copied to mjx_gcrl/assets/) when that holds a run; $OUT/humanoid_expert/ comes back with humanoid_expert.npz,
-  # ppo_state.msgpack and progress.csv: copy them there and commit them for the next call
+  # bench/carry/humanoid_expert, where the chain's latest state is committed) when that holds a run.
+  # $OUT/humanoid_expert/ comes back with humanoid_expert.npz, ppo_state.msgpack and progress.csv: copy
+  # them there and commit them for the next call; a link's policy ships when its humanoid_expert.npz is
+  # copied to mjx_gcrl/assets/
   # HX_MAZE=<layout>: the maze fine-tune instead, its own chain (bench/carry/humanoid_maze, into
   # $OUT/humanoid_maze/), started from the open-floor chain's state when it holds no run yet
   name=humanoid_expert; maze=()
